@@ -502,10 +502,13 @@ def quat_to_mat(q):
                      2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(*q.shape[:-1], 3, 3)
 
 
-def unproject(depth, K, viewmat):
-    """Pixel centres with camera-z depth -> world points. depth (...,H,W), K (...,3,3), viewmat (...,4,4)."""
+def unproject(depth, K, viewmat, stride=1):
+    """Pixel centres with camera-z depth -> world points. depth (...,H,W), K (...,3,3), viewmat (...,4,4).
+
+    With stride s, depth is a subsampled image x[..., s//2::s, s//2::s]: entry (i, j) is pixel (i*s + s//2, j*s + s//2).
+    """
     H, W = depth.shape[-2:]
-    j, i = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    j, i = np.meshgrid(np.arange(W) * stride + stride // 2 + 0.5, np.arange(H) * stride + stride // 2 + 0.5)
     pix = np.stack([j, i, np.ones_like(j)], -1)                          # (H, W, 3)
     rays = pix @ np.swapaxes(np.linalg.inv(K), -1, -2)[..., None, :, :]  # (..., H, W, 3) with z = 1
     cam = rays * depth[..., None]
@@ -513,15 +516,16 @@ def unproject(depth, K, viewmat):
     return (cam - t[..., None, :]) @ R                                   # R^T (x - t), row-vector form
 
 
-def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, static_tol=1e-3):
+def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, static_tol=1e-3, stride=1):
     """Exact 3D scene flow of every pixel from t to t+h, and a static mask.
 
     depth/seg/valid (...,H,W), K (...,3,3), viewmat (...,4,4) at time t; poses_t / poses_th (..., nbody, 7) of
     every body at t and t+h. Each valid pixel is unprojected at t, assigned its body by segmentation, and moved
     rigidly with that body's pose change. Returns flow (...,H,W,3) metres (zero where invalid) and static
-    (...,H,W) bool: valid pixels whose body moved less than static_tol (metres at the pixel's point).
+    (...,H,W) bool: valid pixels whose body moved less than static_tol (metres at the pixel's point). stride: the
+    images are subsampled as in unproject (only the pixels that supervise Gaussians are computed).
     """
-    X = unproject(depth, K, viewmat)                                     # (..., H, W, 3)
+    X = unproject(depth, K, viewmat, stride)                             # (..., H, W, 3)
     body = np.maximum(seg, 0).astype(np.int64).reshape(*seg.shape[:-2], -1, 1)  # (..., H*W, 1)
     p_t = np.take_along_axis(poses_t, body, axis=-2).reshape(*seg.shape, 7)     # (..., H, W, 7) pose per pixel
     p_th = np.take_along_axis(poses_th, body, axis=-2).reshape(*seg.shape, 7)

@@ -169,3 +169,192 @@ def test_physics_stable_under_random_actions():
         assert np.all(np.isfinite(env.data.qpos))
         free = [env.model.body(n).id for n in sim.OBJECTS] + env.distractors
         assert np.all(env.data.xpos[free, 2] > 0.0)                       # nothing sinks through the table
+
+
+# ==================================================================== losses.py
+import torch  # noqa: E402
+
+import losses  # noqa: E402
+
+
+def test_ssim_identity_closed_form_and_symmetry():
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.rand(2, 3, 24, 24, generator=g), torch.rand(2, 3, 24, 24, generator=g)
+    assert abs(float(losses.ssim(x, x)) - 1) < 1e-6
+    assert float(losses.ssim(x, y)) < 0.5 and abs(float(losses.ssim(x, y) - losses.ssim(y, x))) < 1e-6
+    a, b = torch.full((1, 1, 32, 32), 0.3), torch.full((1, 1, 32, 32), 0.6)  # constant: no variance, no structure
+    c1 = 0.01 ** 2
+    centre = losses.ssim(a, b, reduce=False)[0, 0, 16, 16]               # away from the zero-padded border
+    assert abs(float(centre) - (2 * 0.3 * 0.6 + c1) / (0.3 ** 2 + 0.6 ** 2 + c1)) < 1e-4  # float32 var
+    w = losses.gaussian_window()
+    assert w.shape == (11, 11) and abs(float(w.sum()) - 1) < 1e-6 and w[5, 5] == w.max()
+
+
+def test_masked_terms_ignore_invalid_pixels():
+    g = torch.Generator().manual_seed(1)
+    pred, target = torch.rand(2, 1, 8, 8, generator=g), torch.rand(2, 1, 8, 8, generator=g)
+    valid = torch.rand(2, 1, 8, 8, generator=g) > 0.3
+    ref = losses.masked_mean((pred - target).abs(), valid)
+    changed = target.clone()
+    changed[~valid] = 100.0                                              # missing depth: never read
+    assert torch.equal(losses.masked_mean((pred - changed).abs(), valid), ref)
+    by_hand = sum(abs(float(p - t)) for p, t, v in zip(pred.flatten(), target.flatten(), valid.flatten()) if v)
+    assert abs(float(ref) - by_hand / int(valid.sum())) < 1e-6
+    assert float(losses.masked_mean(pred, torch.zeros_like(valid))) == 0.0
+
+
+def fake_world(B=2, N=6, Hn=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    delta = torch.randn(B, Hn, N, 3, generator=g) * 0.01
+    gate = torch.rand(B, Hn, N, generator=g)
+    return {"future": {"delta": delta, "gate": gate}}, delta, gate
+
+
+def test_flow_and_static_terms_zero_for_perfect_prediction():
+    world, delta, gate = fake_world()
+    motion = gate[..., None] * delta
+    static = motion.abs().sum(-1) < 0.004
+    tgt = {"index": torch.arange(2), "slot": torch.tensor([1, 3]), "K": torch.zeros(2 * 2 * 2, 3, 3),
+           "horizon_valid": torch.zeros(2, 2, dtype=torch.bool), "flow": motion[:, [1, 3]],
+           "flow_valid": torch.ones(2, 2, 6, dtype=torch.bool), "static": static[:, [1, 3]]}
+    tgt["horizon_valid"][:] = True
+    w = losses.LossWeights(rgb=0, depth=0, alpha=0)
+    with pytest.raises(KeyError):                                        # images are required when horizons exist
+        losses.future_loss(world, tgt, w)
+    tgt["horizon_valid"][:] = False                                      # no valid horizon: nothing is supervised
+    _, terms, _ = losses.future_loss(world, tgt, w)
+    assert float(terms["fut_flow"]) == 0 and float(terms["fut_stat"]) == 0
+    tgt["horizon_valid"][0, 0] = True
+    tgt["rgb"], tgt["depth"] = torch.zeros(8, 3, 4, 4), torch.zeros(8, 1, 4, 4)
+    tgt["valid"], tgt["viewmat"] = torch.zeros(8, 1, 4, 4, dtype=torch.bool), torch.eye(4).expand(8, 4, 4)
+    tgt["K"] = torch.tensor([[4.0, 0, 2], [0, 4, 2], [0, 0, 1]]).expand(8, 3, 3)
+    world["future"].update({k: torch.zeros(2, 4, 6, *s) for k, s in (("means", (3,)), ("quats", (4,)),
+                                                                      ("scales", (3,)), ("opacities", ()),
+                                                                      ("sh", (4, 3)))})
+    world["future"]["quats"][..., 0] = 1
+    _, terms, _ = losses.future_loss(world, tgt, w)
+    assert float(terms["fut_flow"]) == 0                                 # m * delta_mu equals the exact flow
+    tgt["flow"] = tgt["flow"] + 0.01
+    _, terms, _ = losses.future_loss(world, tgt, w)
+    assert abs(float(terms["fut_flow"]) - 0.03) < 1e-6                   # L1 over xyz: 3 x 1 cm
+    stat_motion = (motion[0, 1].abs().sum(-1))[static[0, 1]]
+    expect = float(stat_motion.mean()) if len(stat_motion) else 0.0
+    assert abs(float(terms["fut_stat"]) - expect) < 1e-7
+
+
+def test_terms_switch_off_and_nonfinite_loss_is_loud():
+    out = {"v": torch.zeros(2, 8, 4), "u": torch.ones(2, 8, 4), "world": None}
+    loss, terms, _ = losses.total_loss(out, {}, losses.LossWeights())
+    assert float(loss) == 1.0 and set(terms) == {"act"}
+    out["v"] = torch.full((2, 8, 4), float("nan"))
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        losses.total_loss(out, {}, losses.LossWeights())
+
+
+# ==================================================================== train.py and evaluate.py
+import json  # noqa: E402
+import os  # noqa: E402
+
+import evaluate  # noqa: E402
+import model  # noqa: E402
+import train  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("run")
+    data, out = str(root / "demos"), str(root / "full")
+    train.main(["--tiny", "--out", out, "--data-dir", data])
+    return data, out
+
+
+def test_train_smoke_writes_checkpoint_and_figure(tiny_run):
+    data, out = tiny_run
+    ckpt = train.load_checkpoint(os.path.join(out, "ckpt.pt"))
+    assert ckpt["step"] == 4 and ckpt["model_config"]["variant"] == "full"
+    assert {"model", "ema", "optimizer", "train_config", "loss_weights", "rng"} <= set(ckpt)
+    assert "red" in ckpt["model_config"]["vocab"] and "action_std" in ckpt["model"]  # vocabulary, normalisation
+    assert not any(f.endswith(".tmp") for f in os.listdir(out))
+    assert os.path.getsize(os.path.join(out, "world.png")) > 1000
+    policy = train.build_policy(ckpt)
+    assert torch.equal(policy.state_dict()["action_std"], ckpt["ema"]["action_std"])
+
+
+def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
+    _, out = tiny_run
+    rc = evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--shift", "all", "--episodes", "1",
+                        "--videos", "1", "--out", str(tmp_path)])
+    report = json.load(open(tmp_path / "report.json"))
+    assert rc == 0 and set(report["rates"]) == {*sim.SHIFTS, "overall"}
+    assert len(report["episodes"]) == len(sim.SHIFTS) and report["rates"]["overall"]["episodes"] == 8
+    assert all(os.path.getsize(tmp_path / f"{s}_{evaluate.EVAL_SEED}.mp4") > 0 for s in sim.SHIFTS)
+
+
+def test_resume_continues_exactly(tiny_run, tmp_path):
+    data, _ = tiny_run
+    cfg = train.tiny(train.TrainConfig(data_dir=data, out=str(tmp_path / "a")))
+    overrides = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}
+    full = train.train(cfg, losses.LossWeights(), model_overrides=overrides)
+    cut = train.TrainConfig(**{**cfg.__dict__, "out": str(tmp_path / "b"), "steps": 2})
+    train.train(cut, losses.LossWeights(), model_overrides=overrides)  # "interrupted" after step 2
+    resumed = train.train(train.TrainConfig(**{**cut.__dict__, "steps": 4}), losses.LossWeights(), resume=True)
+    a, b = train.load_checkpoint(full), train.load_checkpoint(resumed)
+    assert a["step"] == b["step"] == 4
+    for k in a["model"]:
+        assert torch.allclose(a["model"][k], b["model"][k], atol=1e-6), k
+
+
+def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypatch):
+    data, _ = tiny_run
+    cfg = train.tiny(train.TrainConfig(data_dir=data, out=str(tmp_path)))
+    overrides = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}
+    real, calls = train.Demos.policy_batch, []
+
+    def poisoned(self, idx, rng, pad):
+        batch = real(self, idx, rng, pad)
+        calls.append(1)
+        if len(calls) == 3:
+            batch["actions"] = batch["actions"] * float("nan")
+        return batch
+
+    monkeypatch.setattr(train.Demos, "policy_batch", poisoned)
+    with pytest.raises(SystemExit, match=r"step 3: non-finite.*step 2"):
+        train.train(cfg, losses.LossWeights(), model_overrides=overrides)
+    assert train.load_checkpoint(os.path.join(str(tmp_path), "ckpt.pt"))["step"] == 2
+
+
+def test_evaluate_bad_input(tiny_run, tmp_path, capsys):
+    _, out = tiny_run
+    missing = str(tmp_path / "nope" / "ckpt.pt")
+    assert evaluate.main(["--ckpt", missing]) == 2
+    err = capsys.readouterr().err
+    assert missing in err and "python train.py" in err and len(err.strip().splitlines()) == 1
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    assert evaluate.main(["--ckpt", str(corrupt)]) == 2 and "corrupt" in capsys.readouterr().err
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"format": "something-else/0"}, foreign)
+    assert evaluate.main(["--ckpt", str(foreign)]) == 2 and "format" in capsys.readouterr().err
+    other = train.load_checkpoint(os.path.join(out, "ckpt.pt"))
+    other["model_config"]["d_model"] = 48                                 # weights of another config
+    torch.save(other, tmp_path / "other.pt")
+    assert evaluate.main(["--ckpt", str(tmp_path / "other.pt")]) == 2 and "match" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--shift", "fog"])
+    assert "standard, camera" in capsys.readouterr().err
+
+
+def test_wilson_interval():
+    lo, hi = evaluate.wilson(45, 50)
+    assert abs(lo - 0.786) < 2e-3 and abs(hi - 0.957) < 2e-3              # the textbook values for 45/50
+    assert evaluate.wilson(0, 10)[0] == 0.0 and evaluate.wilson(10, 10)[1] == 1.0
+
+
+def test_gaussian_source_pixels_agree_between_model_and_sim(demo):
+    ep, s, f = demo[0], 4, 16
+    depth = ep["depth"][5][:, s // 2::s, s // 2::s]                      # (V, f, f) each Gaussian's pixel
+    K, viewmat = ep["K"][5], ep["viewmat"][5]
+    a = sim.unproject(depth, K, viewmat, stride=s)
+    b = model.unproject(torch.from_numpy(depth)[None].double(), torch.from_numpy(K)[None].double(),
+                        torch.from_numpy(viewmat)[None].double(), 64)[0]
+    assert a.shape == (2, f, f, 3) and np.allclose(a, b.numpy(), atol=1e-5)

@@ -1,0 +1,203 @@
+"""Closed-loop evaluation of a trained policy under the LIBERO-Plus style shifts.
+
+    python evaluate.py --shift layout            # 50 episodes, success rate with a 95% Wilson interval
+    python evaluate.py --shift all               # standard + the seven shifts, a table like the paper's
+    python evaluate.py --visualize               # decoded-world figure (needs the head: training checkpoint)
+    python evaluate.py --latency                 # one action chunk, deployed policy vs a pi05 policy
+
+The policy is deployed first (policy.deploy(): no World Representation Head, no renderer). It predicts an
+action chunk of H_a steps and executes the first --exec-steps of them before predicting again (receding
+horizon). Evaluation seeds start at 1_000_000, far from the training demos' seeds 0 .. episodes-1.
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+import model
+import sim
+
+EVAL_SEED = 1_000_000
+
+
+def wilson(successes, n, z=1.96):
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def obs_to_batch(obs, device):
+    """One env observation -> the policy's batch-of-one input (images float in [0,1], (1,V,3,H,W))."""
+    return {"rgb": torch.from_numpy(obs["rgb"]).permute(0, 3, 1, 2)[None].float().div(255).to(device),
+            "state": torch.from_numpy(obs["state"])[None].to(device), "instruction": [obs["instruction"]],
+            "K": torch.from_numpy(obs["K"])[None].to(device), "viewmat": torch.from_numpy(obs["viewmat"])[None].to(device)}
+
+
+def run_episode(env, policy, seed, exec_steps, frames=None):
+    """One closed-loop episode; appends annotated frames (both views side by side) when `frames` is a list."""
+    obs, info = env.reset(seed=seed)
+    device = next(policy.parameters()).device
+    done = False
+    while not done:
+        chunk = policy.sample_actions(obs_to_batch(obs, device))[0].cpu().numpy()  # (H_a, 4)
+        for action in chunk[:exec_steps]:
+            obs, _, terminated, truncated, info = env.step(action)
+            if frames is not None:
+                frames.append(np.concatenate(list(obs["rgb"]), 1))
+            done = terminated or truncated
+            if done:
+                break
+    return info["success"], env.steps
+
+
+def write_video(path, frames, success, fps=10):
+    import cv2
+    h, w = frames[0].shape[:2]
+    scale = max(1, 256 // h)
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w * scale, h * scale))
+    if not writer.isOpened():
+        raise RuntimeError(f"OpenCV could not open a video writer for {path}")
+    for f in frames:
+        big = cv2.resize(f[..., ::-1], (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
+        colour = (0, 200, 0) if success else (0, 0, 220)
+        cv2.putText(big, "success" if success else "failure", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, colour, 2)
+        writer.write(big)
+    writer.release()
+
+
+def evaluate(policy, shifts, episodes, seed, level, exec_steps, out_dir, videos=3, progress=True):
+    """Run `episodes` episodes per shift; returns the report dict (also written as JSON with videos)."""
+    os.makedirs(out_dir, exist_ok=True)
+    records = []
+    for shift in shifts:
+        env = sim.PickPlaceEnv(shift, level=level, image_size=policy.cfg.image_size)
+        for i in range(episodes):
+            frames = [] if i < videos else None
+            success, steps = run_episode(env, policy, seed + i, exec_steps, frames)
+            records.append({"seed": seed + i, "shift": shift, "level": level, "success": bool(success),
+                            "steps": steps})
+            if frames:
+                write_video(os.path.join(out_dir, f"{shift}_{seed + i}.mp4"), frames, success)
+            if progress:
+                wins = sum(r["success"] for r in records if r["shift"] == shift)
+                print(f"\r{shift}: {i + 1}/{episodes} episodes, {wins} successes", end="", flush=True)
+        if progress:
+            print()
+    rates = {}
+    for shift in [*shifts, "overall"]:
+        sel = [r["success"] for r in records if shift == "overall" or r["shift"] == shift]
+        lo, hi = wilson(sum(sel), len(sel))
+        rates[shift] = {"success": float(np.mean(sel)), "ci95": [lo, hi], "episodes": len(sel)}
+    report = {"episodes": records, "rates": rates, "level": level, "exec_steps": exec_steps}
+    tmp = os.path.join(out_dir, "report.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(report, f, indent=1)
+    os.replace(tmp, os.path.join(out_dir, "report.json"))
+    return report
+
+
+def print_table(report):
+    print("| condition | success | 95% CI | episodes |\n|---|---|---|---|")
+    for shift, r in report["rates"].items():
+        name = "**Overall**" if shift == "overall" else shift
+        print(f"| {name} | {100 * r['success']:.1f} | {100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f} | "
+              f"{r['episodes']} |")
+
+
+def chunk_latency(policy, obs, repeats=30):
+    """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm."""
+    batch = obs_to_batch(obs, next(policy.parameters()).device)
+    for _ in range(3):
+        policy.sample_actions(batch)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        policy.sample_actions(batch)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def prefix_tokens(cfg):
+    image = cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2
+    return image + cfg.max_text_len + (cfg.n_state_tokens + cfg.n_pred_tokens) * cfg.has_world_tokens
+
+
+def latency(policy, pi05_ckpt):
+    import train
+    if os.path.exists(pi05_ckpt):
+        base, name = train.build_policy(train.load_checkpoint(pi05_ckpt)).deploy(), f"pi05 ({pi05_ckpt})"
+    else:
+        base = model.Policy(model.ModelConfig(**{**policy.cfg.__dict__, "variant": "pi05"})).deploy()
+        name = "pi05 (same size, untrained)"
+    obs, _ = sim.PickPlaceEnv().reset(seed=EVAL_SEED)
+    rows = [(name, base), (f"{policy.cfg.variant} (deployed)", policy)]
+    t = [chunk_latency(p, obs) for _, p in rows]
+    print("| policy | prefix tokens | ms / action chunk | ratio |\n|---|---|---|---|")
+    for (n, p), ti in zip(rows, t):
+        print(f"| {n} | {prefix_tokens(p.cfg)} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
+
+
+def after_training(ckpt_path, episodes):
+    """What train.py runs at the end: a short standard evaluation and the decoded-world figure."""
+    import train
+    ckpt = train.load_checkpoint(ckpt_path)
+    out_dir = os.path.join(os.path.dirname(ckpt_path), "eval")
+    policy = train.build_policy(ckpt).deploy()
+    report = evaluate(policy, ["standard"], episodes, EVAL_SEED, 3, 4, out_dir, videos=1)
+    print_table(report)
+    if ckpt["model_config"]["variant"] not in ("pi05", "tokens"):
+        print("figure:", train.world_figure(ckpt, os.path.join(os.path.dirname(ckpt_path), "world.png")))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="Evaluate a trained policy in closed loop.")
+    p.add_argument("--shift", default="standard", help=f"one of {', '.join(sim.SHIFTS)}, or all")
+    p.add_argument("--ckpt", default="runs/full/ckpt.pt", help="checkpoint written by train.py")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per condition")
+    p.add_argument("--seed", type=int, default=EVAL_SEED, help="first episode seed")
+    p.add_argument("--level", type=int, default=3, help="shift strength 1-5")
+    p.add_argument("--exec-steps", type=int, default=4, help="actions executed per predicted chunk")
+    p.add_argument("--videos", type=int, default=3, help="MP4s of the first episodes of each condition")
+    p.add_argument("--out", default="", help="report folder (default: <ckpt folder>/eval_<shift>)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--visualize", action="store_true", help="write the decoded-world figure and stop")
+    p.add_argument("--latency", action="store_true", help="time one action chunk against pi05 and stop")
+    p.add_argument("--pi05-ckpt", default="runs/pi05/ckpt.pt", help="baseline checkpoint for --latency")
+    args = p.parse_args(argv)
+    if args.shift != "all" and args.shift not in sim.SHIFTS:
+        p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
+    if not 1 <= args.level <= 5:
+        p.error(f"--level must be in 1..5, got {args.level}")
+    torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
+    import train
+    try:
+        ckpt = train.load_checkpoint(args.ckpt)
+        policy = train.build_policy(ckpt)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.visualize:
+        print("figure:", train.world_figure(ckpt, os.path.join(os.path.dirname(args.ckpt), "world.png")))
+        return 0
+    policy = policy.deploy().to(args.device)
+    if args.latency:
+        latency(policy, args.pi05_ckpt)
+        return 0
+    shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
+    out = args.out or os.path.join(os.path.dirname(args.ckpt), f"eval_{args.shift}_l{args.level}")
+    report = evaluate(policy, shifts, args.episodes, args.seed, args.level, args.exec_steps, out, args.videos)
+    print_table(report)
+    print(f"report: {os.path.join(out, 'report.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

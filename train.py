@@ -1,0 +1,350 @@
+"""Train a GaussianDream++ policy: `python train.py` does the whole job on 2 CPU cores.
+
+1. collects expert demos into data/demos if they are missing (sim.collect),
+2. trains the `full` variant: L = L_act + lambda_cur L_cur + lambda_fut L_fut (losses.py), rendering only a
+   subset of the batch and of the horizons each step (the world terms stay exact, they are just subsampled),
+3. checkpoints atomically to runs/<variant>/ckpt.pt (resume with --resume),
+4. evaluates the deployed policy briefly and writes the decoded-world figure.
+
+    python train.py --variant pi05 --steps 3000 --out runs/pi05
+    python train.py --tiny                       # a few seconds: the smoke setting the tests use
+    torchrun --nproc_per_node=2 train.py         # DistributedDataParallel, one process per core or GPU
+"""
+import argparse
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+import losses
+import model
+import sim
+
+CKPT_FORMAT = "gaussiandream-pp-teaching/1"
+
+
+@dataclass
+class TrainConfig:
+    variant: str = "full"        # one of model.VARIANTS
+    episodes: int = 200          # expert demos (seeds data_seed ..)
+    data_seed: int = 0           # first demo seed; evaluation uses seeds from 1_000_000 on
+    data_dir: str = "data/demos"  # demo cache (git-ignored)
+    steps: int = 3000            # optimiser steps
+    batch_size: int = 32
+    lr: float = 3e-4             # AdamW peak learning rate, linear warmup then cosine decay to 10%
+    warmup: int = 200
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    ema: float = 0.999           # decay of the weight EMA used for evaluation
+    shift_pad: int = 4           # random-shift augmentation of the policy's images, pixels
+    render_batch: int = 4        # samples of the batch whose worlds are rendered each step
+    render_horizons: int = 1     # horizon slots rendered each step (drawn at random from the 4)
+    render_size: int = 32        # supervision images are rendered at this size (targets area-downsampled)
+    seed: int = 0
+    out: str = ""                # run folder; default runs/<variant>
+    device: str = ""             # default: cuda when present, else cpu
+    eval_episodes: int = 20      # closed-loop episodes after training (standard condition)
+    ckpt_every: int = 250
+    log_every: float = 5.0       # seconds between log lines
+
+
+def tiny(cfg):
+    """The smoke setting: seconds on a CPU, every code path exercised."""
+    return TrainConfig(**{**asdict(cfg), "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1,
+                          "render_batch": 2, "render_horizons": 2, "eval_episodes": 1, "ckpt_every": 2,
+                          "log_every": 0.0})
+
+
+class Demos:
+    """All demo steps in memory, and the batches (policy inputs + world supervision targets) drawn from them."""
+
+    def __init__(self, files, chunk, horizons, field_size):
+        eps = sim.load_demos(files)
+        if not eps:
+            raise RuntimeError("no expert demos were collected: the expert failed every episode")
+        self.arrays = {k: np.concatenate([e[k] for e in eps]) for k in eps[0] if k != "instruction"}
+        self.instructions = sum(([e["instruction"]] * len(e["state"]) for e in eps), [])
+        self.last = np.concatenate([np.full(len(e["state"]), len(e["state"]) - 1) for e in eps])  # per step
+        starts = np.cumsum([0] + [len(e["state"]) for e in eps])[:-1]
+        self.last += np.repeat(starts, [len(e["state"]) for e in eps])  # global index of the episode's last step
+        self.chunk, self.horizons, self.field = chunk, np.array(horizons), field_size
+        self.n = len(self.last)
+
+    def stats(self):
+        a, s = self.arrays["action"], self.arrays["state"]
+        std = lambda x: np.maximum(x.std(0), 1e-3)                       # noqa: E731
+        return [torch.tensor(v, dtype=torch.float32) for v in (s.mean(0), std(s), a.mean(0), std(a))]
+
+    def policy_batch(self, idx, rng, pad):
+        A = self.arrays
+        steps = np.minimum(idx[:, None] + np.arange(self.chunk), self.last[idx][:, None])  # past the end: the
+        rgb = torch.from_numpy(A["rgb"][idx]).permute(0, 1, 4, 2, 3).float() / 255  # resting frame's hold
+        return {"rgb": random_shift(rgb, pad, rng) if pad else rgb, "state": torch.from_numpy(A["state"][idx]),
+                "instruction": [self.instructions[i] for i in idx], "K": torch.from_numpy(A["K"][idx]),
+                "viewmat": torch.from_numpy(A["viewmat"][idx]), "actions": torch.from_numpy(A["action"][steps])}
+
+    def images(self, idx, size):
+        """Targets at render size: rgb (M,V,3,S,S), depth, valid (M,V,1,S,S), K scaled to S, viewmat."""
+        A, H = self.arrays, self.arrays["rgb"].shape[2]
+        f = H // size
+        pool = lambda x: x.reshape(*x.shape[:-2], size, f, size, f)    # noqa: E731
+        rgb = pool(torch.from_numpy(A["rgb"][idx]).permute(0, 1, 4, 2, 3).float() / 255).mean((-3, -1))
+        valid = pool(torch.from_numpy(A["valid"][idx])).all(-1).all(-2)[:, :, None]
+        depth = pool(torch.from_numpy(A["depth"][idx])).mean((-3, -1))[:, :, None]  # mixed only where invalid
+        K = torch.from_numpy(A["K"][idx]).clone()
+        K[..., :2, :] *= size / H                                        # pixel centres stay at (j+0.5, i+0.5)
+        flat = lambda x: x.flatten(0, 1)                                 # noqa: E731  (M*V, ...)
+        return {"rgb": flat(rgb), "depth": flat(depth), "valid": flat(valid), "K": flat(K),
+                "viewmat": flat(torch.from_numpy(A["viewmat"][idx]))}
+
+    def world_targets(self, idx, rng, cfg, future):
+        """Current targets for idx, and future targets for cfg.render_horizons random slots (eq:future_render)."""
+        A, s = self.arrays, self.arrays["rgb"].shape[2] // self.field
+        targets = {"cur": {**self.images(idx, cfg.render_size), "index": torch.arange(len(idx))}}
+        if not future:
+            return targets
+        slot = np.sort(rng.choice(len(self.horizons), cfg.render_horizons, replace=False))
+        th = idx[:, None] + self.horizons[slot]                          # (R, Hr) global step of t+h
+        ok = th <= self.last[idx][:, None]                               # inside the episode
+        th = np.where(ok, th, idx[:, None])
+        t = np.repeat(idx, len(slot))
+        src = lambda x: x[t][:, :, s // 2::s, s // 2::s]                # noqa: E731  each Gaussian's pixel
+        flow, static = sim.scene_flow(src(A["depth"]), A["K"][t], A["viewmat"][t], src(A["seg"]), src(A["valid"]),
+                                      A["poses"][t][:, None], A["poses"][th.ravel()][:, None], stride=s)
+        per_gauss = lambda x: torch.from_numpy(x.reshape(len(idx), len(slot), -1, *x.shape[4:]))  # noqa: E731
+        targets["fut"] = {**self.images(th.ravel(), cfg.render_size), "index": torch.arange(len(idx)),
+                          "slot": torch.from_numpy(slot), "horizon_valid": torch.from_numpy(ok),
+                          "flow": per_gauss(flow), "flow_valid": per_gauss(src(A["valid"])),
+                          "static": per_gauss(static)}
+        return targets
+
+
+def random_shift(rgb, pad, rng):
+    """DrQ-style augmentation: replicate-pad each image by `pad` pixels and crop back at a random offset."""
+    B, V, C, H, W = rgb.shape
+    padded = F.pad(rgb.flatten(0, 1), (pad,) * 4, mode="replicate")     # (B*V, C, H+2p, W+2p)
+    dx, dy = rng.integers(0, 2 * pad + 1, (2, B * V))
+    crops = [padded[i, :, y:y + H, x:x + W] for i, (x, y) in enumerate(zip(dx, dy))]
+    return torch.stack(crops).reshape(B, V, C, H, W)
+
+
+def to_device(obj, device):
+    if torch.is_tensor(obj):
+        return obj.to(device, non_blocking=True)
+    if isinstance(obj, dict):
+        return {k: to_device(v, device) for k, v in obj.items()}
+    return obj
+
+
+def save_checkpoint(path, **ckpt):
+    """Write to a temp file, then rename: an interrupted run keeps the last complete checkpoint."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = path + ".tmp"
+    torch.save({"format": CKPT_FORMAT, **ckpt}, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, map_location="cpu"):
+    """The checkpoint dict, or a clear error for a missing, corrupt or foreign file."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no checkpoint at {path}; create it with: python train.py --out "
+                                f"{os.path.dirname(path) or '.'}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as e:
+        raise ValueError(f"checkpoint {path} is corrupt or not a torch file ({type(e).__name__}); recreate it "
+                         f"with: python train.py --out {os.path.dirname(path) or '.'}") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
+        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"checkpoint {path} has format {found!r}, this code reads {CKPT_FORMAT!r}; retrain "
+                         f"with: python train.py --out {os.path.dirname(path) or '.'}")
+    return ckpt
+
+
+def build_policy(ckpt, weights="ema"):
+    """Rebuild the policy a checkpoint describes (its config, vocabulary and normalisation included)."""
+    try:
+        policy = model.Policy(model.ModelConfig(**ckpt["model_config"]))
+        policy.load_state_dict(ckpt[weights])
+    except (KeyError, TypeError, RuntimeError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"checkpoint does not match this code's model: {first}") from e
+    return policy
+
+
+def lr_at(step, cfg):
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+def loss_weights(args):
+    w = losses.LossWeights()
+    for term in ("rgb", "depth", "alpha", "flow"):
+        if getattr(args, f"no_{term}"):
+            setattr(w, term, 0.0)
+    return w
+
+
+def train(cfg, weights, resume=False, model_overrides=None):
+    """Train one policy; returns the path of its checkpoint."""
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    out = cfg.out or os.path.join("runs", cfg.variant)
+    ckpt_path = os.path.join(out, "ckpt.pt")
+    files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=cfg.data_dir)
+    prior = load_checkpoint(ckpt_path) if resume else None
+    if prior is not None:
+        mcfg = model.ModelConfig(**prior["model_config"])
+    else:
+        vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
+        mcfg = model.ModelConfig(**{"variant": cfg.variant, "vocab": vocab, **(model_overrides or {})})
+    demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
+    policy = model.Policy(mcfg)
+    policy.set_normalization(*demos.stats())
+    ema = model.Policy(mcfg)
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step = 0
+    if prior is not None:
+        policy.load_state_dict(prior["model"])
+        opt.load_state_dict(prior["optimizer"])
+        step = prior["step"]
+        rng.bit_generator.state = prior["rng"]["numpy"]                  # the same batches as an unbroken run
+        torch.set_rng_state(prior["rng"]["torch"])
+        print(f"resumed {ckpt_path} at step {step}")
+    ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())
+    policy.to(device).train()
+    ema.to(device).eval().requires_grad_(False)
+
+    saved = {"step": prior["step"] if prior is not None else None}
+
+    def checkpoint():
+        saved["step"] = step
+        save_checkpoint(ckpt_path, model_config=asdict(mcfg), train_config=asdict(cfg), loss_weights=asdict(weights),
+                        model=policy.state_dict(), ema=ema.state_dict(), optimizer=opt.state_dict(), step=step,
+                        rng={"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()})
+
+    print(f"training {cfg.variant} on {device}: {demos.n} samples from {len(files)} demos, "
+          f"{sum(policy.param_counts().values()) / 1e6:.2f}M parameters, {cfg.steps} steps")
+    t_log, t_start, start_step = time.time(), time.time(), step
+    while step < cfg.steps:
+        t0 = time.time()
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step, cfg)
+        idx = rng.integers(0, demos.n, cfg.batch_size)
+        batch = to_device(demos.policy_batch(idx, rng, cfg.shift_pad), device)
+        targets = {}
+        if mcfg.has_head:
+            targets = to_device(demos.world_targets(idx[:cfg.render_batch], rng, cfg, mcfg.has_future), device)
+        out_ = policy(batch, world_index=torch.arange(cfg.render_batch, device=device) if mcfg.has_head else None)
+        try:
+            loss, terms, _ = losses.total_loss(out_, targets, weights)
+        except FloatingPointError as e:
+            last = f"{ckpt_path} (step {saved['step']})" if saved["step"] is not None else "none yet"
+            raise SystemExit(f"training stopped at step {step + 1}: {e}. Last good checkpoint: {last}") from e
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        opt.step()
+        with torch.no_grad():
+            for e, p in zip(ema.state_dict().values(), policy.state_dict().values()):
+                e.copy_(e * cfg.ema + p * (1 - cfg.ema) if e.is_floating_point() else p)
+        step += 1
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            checkpoint()
+        if time.time() - t_log >= cfg.log_every or step == cfg.steps:
+            ms = (time.time() - t0) * 1e3
+            eta = (time.time() - t_start) / (step - start_step) * (cfg.steps - step)
+            print(f"step {step:5d} | loss {loss.item():.4f} | " + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
+                  + f" | {ms:.0f} ms/step | eta {eta / 60:.1f} min", flush=True)
+            t_log = time.time()
+    return ckpt_path
+
+
+def world_figure(ckpt, path, t_frac=0.4):
+    """The paper's qualitative figure: ground truth, Current Reconstruction and Future Prediction, RGB and depth,
+    both views, for one demo step; written as a PNG. Needs a checkpoint whose policy has the head."""
+    import cv2
+    cfg, policy = TrainConfig(**ckpt["train_config"]), build_policy(ckpt).eval()
+    if not policy.cfg.has_head:
+        raise ValueError(f"variant {policy.cfg.variant!r} has no World Representation Head to visualise")
+    files = sim.collect(1, seed=cfg.data_seed, out_dir=cfg.data_dir, verbose=False)
+    demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
+    size, idx = demos.arrays["rgb"].shape[2], np.array([int(t_frac * demos.n)])
+    rng = np.random.default_rng(0)
+    fig_cfg = TrainConfig(**{**asdict(cfg), "render_size": size, "render_horizons": len(policy.cfg.horizons)})
+    targets = demos.world_targets(idx, rng, fig_cfg, policy.cfg.has_future)
+    with torch.no_grad():
+        world = policy(demos.policy_batch(idx, rng, 0))["world"]
+        V = policy.cfg.n_views
+        cur = losses.render(losses.repeat_views(world, V), targets["cur"]["K"], targets["cur"]["viewmat"], size)
+    columns = [("ground truth t", targets["cur"]["rgb"], targets["cur"]["depth"], targets["cur"]["valid"]),
+               ("current recon.", cur[0], cur[1], cur[2] > 0.5)]
+    if policy.cfg.has_future:
+        slot = int(np.flatnonzero(targets["fut"]["horizon_valid"][0].numpy())[-1])  # the longest valid horizon
+        fut = {k: v[:, slot] for k, v in world["future"].items()}
+        tf = {k: targets["fut"][k].reshape(len(policy.cfg.horizons), -1, *targets["fut"][k].shape[1:])[slot]
+              for k in ("rgb", "depth", "valid", "K", "viewmat")}
+        with torch.no_grad():
+            pred = losses.render(losses.repeat_views(fut, V), tf["K"], tf["viewmat"], size)
+        h = policy.cfg.horizons[slot]
+        columns += [(f"ground truth t+{h}", tf["rgb"], tf["depth"], tf["valid"]),
+                    (f"future pred. t+{h}", pred[0], pred[1], pred[2] > 0.5)]
+    lo, hi = float(targets["cur"]["depth"][targets["cur"]["valid"]].min()), float(
+        targets["cur"]["depth"][targets["cur"]["valid"]].max())
+    tiles = []
+    for name, rgb, depth, valid in columns:
+        rows = []
+        for v in range(rgb.shape[0]):
+            img = (rgb[v].permute(1, 2, 0).clamp(0, 1).numpy() * 255).astype(np.uint8)[..., ::-1]
+            d = ((depth[v, 0].numpy() - lo) / max(hi - lo, 1e-6)).clip(0, 1)
+            dimg = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+            dimg[~valid[v, 0].numpy()] = 0
+            rows += [img, dimg]
+        col = cv2.resize(np.concatenate(rows, 0), None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+        label = np.full((24, col.shape[1], 3), 255, np.uint8)
+        cv2.putText(label, name, (4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+        tiles.append(np.concatenate([label, col], 0))
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    cv2.imwrite(path, np.concatenate(tiles, 1))
+    return path
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description="Train a GaussianDream++ (teaching scale) policy.")
+    p.add_argument("--variant", default="full", choices=model.VARIANTS, help="model variant / ablation row")
+    for term in ("rgb", "depth", "alpha", "flow"):
+        p.add_argument(f"--no-{term}", action="store_true", help=f"switch the {term} supervision off")
+    defaults = TrainConfig()
+    for name, help_ in (("steps", "optimiser steps"), ("episodes", "expert demos"), ("batch_size", "batch size"),
+                        ("seed", "training seed"), ("eval_episodes", "closed-loop episodes after training")):
+        p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name), help=help_)
+    p.add_argument("--out", default="", help="run folder (default runs/<variant>)")
+    p.add_argument("--data-dir", default=defaults.data_dir, help="demo cache folder")
+    p.add_argument("--device", default="", help="cpu or cuda (default: cuda when present)")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/ckpt.pt")
+    p.add_argument("--tiny", action="store_true", help="seconds-long smoke run (tests)")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
+    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)})
+    overrides = None
+    if args.tiny:
+        cfg = tiny(cfg)
+        overrides = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}
+    ckpt_path = train(cfg, loss_weights(args), resume=args.resume, model_overrides=overrides)
+    import evaluate
+    evaluate.after_training(ckpt_path, cfg.eval_episodes)
+
+
+if __name__ == "__main__":
+    main()
