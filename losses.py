@@ -158,6 +158,6 @@ def total_loss(out, targets, w):
         if t:
             loss, terms = loss + w.fut * l_fut, {**terms, **t}
     if not torch.isfinite(loss):
-        bad = [k for k, v in terms.items() if not math.isfinite(float(v))]
+        bad = [k for k, v in terms.items() if not math.isfinite(float(v.detach()))]
         raise FloatingPointError(f"non-finite loss; non-finite terms: {bad or 'the sum'}")
     return loss, {k: float(v.detach()) for k, v in terms.items()}, images

@@ -1,8 +1,22 @@
-"""The test suite: `python -m pytest -q test_all.py`. Each block tests one file against an independent reference."""
+"""The test suite: `python -m pytest -q test_all.py`. Each block tests one file against an independent reference
+(MuJoCo's own renderer, a dense all-pairs rasterizer and a literal per-pixel loop, hand-computed losses)."""
+import dataclasses
+import functools
+import json
+import math
+import os
+
 import numpy as np
 import pytest
+import torch
+import torch.nn.functional as F
 
+import evaluate
+import losses
+import model
 import sim
+import splat
+import train
 
 
 # ==================================================================== sim.py
@@ -171,10 +185,799 @@ def test_physics_stable_under_random_actions():
         assert np.all(env.data.xpos[free, 2] > 0.0)                       # nothing sinks through the table
 
 
-# ==================================================================== losses.py
-import torch  # noqa: E402
+# ==================================================================== splat.py
+SPLAT_ARGS = ("means", "quats", "scales", "opacities", "colors")
 
-import losses  # noqa: E402
+
+def _quat_rotation(q):
+    """Rotation matrix of quaternion q (4,) wxyz, column by column as q e_i q*."""
+    w, u = q[0] / q.norm(), q[1:] / q.norm()
+    cross = functools.partial(torch.cross, dim=0)
+    cols = [e + 2 * w * cross(u, e) + 2 * cross(u, cross(u, e))
+            for e in torch.eye(3, dtype=q.dtype)]
+    return torch.stack(cols, dim=1)
+
+
+def _splat_scene(seed, B=2, N=40, W=16, H=12, dtype=torch.float64, spread=2.2, cluster=12):
+    """Random Gaussians seen by random cameras: off-centre principal point,
+    fx != fy, some Gaussians behind the camera or beside the view (where J is
+    clamped), and a cluster of opaque ones that stops pixels early."""
+    gen = torch.Generator().manual_seed(seed)
+    rand = lambda *s: torch.rand(*s, generator=gen, dtype=dtype)  # noqa: E731
+    fx, fy, cx, cy = 0.9 * W, 1.1 * H, 0.37 * W, 0.61 * H
+    z = 0.3 + 1.7 * rand(B, N)
+    x = (2 * rand(B, N) - 1) * spread * 0.5 * W / fx * z
+    y = (2 * rand(B, N) - 1) * spread * 0.5 * H / fy * z
+    z = torch.where(rand(B, N) < 0.05, -z, z)                       # a few behind the camera
+    cluster = min(cluster, N)
+    x[:, :cluster], y[:, :cluster] = 0.05 * rand(B, cluster), 0.05 * rand(B, cluster)
+    p_cam = torch.stack([x, y, z], -1)
+    opacities = 0.05 + 0.9 * rand(B, N)
+    opacities[:, :cluster] = 0.9
+    viewmats, means = [], []
+    for b in range(B):
+        R = _quat_rotation(torch.randn(4, generator=gen, dtype=dtype))   # camera to world
+        t = torch.randn(3, generator=gen, dtype=dtype)
+        means.append(p_cam[b] @ R.T + t)
+        V = torch.eye(4, dtype=dtype)
+        V[:3, :3], V[:3, 3] = R.T, -R.T @ t
+        viewmats.append(V)
+    K = torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=dtype)
+    return dict(means=torch.stack(means), quats=torch.randn(B, N, 4, generator=gen, dtype=dtype),
+                scales=torch.exp(math.log(0.005) + math.log(16.0) * rand(B, N, 3)),
+                opacities=opacities, colors=rand(B, N, 3), viewmats=torch.stack(viewmats),
+                Ks=K.repeat(B, 1, 1), width=W, height=H, background=rand(B, 3))
+
+
+def _splat_loop_reference(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                    background):
+    """gsplat's classic forward transcribed literally (float64, Python loops: per
+    image, per pixel, over the Gaussians in depth order), with splat.py's rule
+    that a Gaussian reaches the pixel centres inside its 3-sigma square.
+    Returns rgb, depth, alpha and counts of pixels stopped early and of drawn
+    pairs whose Jacobian was clamped."""
+    B, N = opacities.shape
+    rgb = torch.zeros(B, 3, height, width, dtype=torch.float64)
+    depth, alpha = torch.zeros(2, B, 1, height, width, dtype=torch.float64)
+    stats = {"stopped": 0, "clamped": 0}
+    for b in range(B):
+        fx, fy, cx, cy = (float(Ks[b, 0, 0]), float(Ks[b, 1, 1]), float(Ks[b, 0, 2]),
+                          float(Ks[b, 1, 2]))
+        Wc, tc = viewmats[b, :3, :3].double(), viewmats[b, :3, 3].double()
+        gs = []
+        for n in range(N):
+            px, py, pz = (Wc @ means[b, n].double() + tc).tolist()
+            if pz < 0.01 or pz > 1e10:
+                continue
+            R = _quat_rotation(quats[b, n].double())
+            S = torch.diag(scales[b, n].double())
+            cov_c = Wc @ R @ S @ S @ R.T @ Wc.T
+            tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+            lim = ((width - cx) / fx + 0.3 * tan_x, cx / fx + 0.3 * tan_x,
+                   (height - cy) / fy + 0.3 * tan_y, cy / fy + 0.3 * tan_y)
+            tx = pz * min(lim[0], max(-lim[1], px / pz))
+            ty = pz * min(lim[2], max(-lim[3], py / pz))
+            J = torch.tensor([[fx / pz, 0, -fx * tx / pz ** 2], [0, fy / pz, -fy * ty / pz ** 2]],
+                             dtype=torch.float64)
+            cov = J @ cov_c @ J.T + 0.3 * torch.eye(2, dtype=torch.float64)
+            det = float(cov[0, 0] * cov[1, 1] - cov[0, 1] ** 2)
+            if det <= 0:
+                continue
+            mid = 0.5 * float(cov[0, 0] + cov[1, 1])
+            radius = math.ceil(3 * math.sqrt(mid + math.sqrt(max(0.01, mid * mid - det))))
+            conic = (float(cov[1, 1]) / det, -float(cov[0, 1]) / det, float(cov[0, 0]) / det)
+            mean2d = (fx * px / pz + cx, fy * py / pz + cy)
+            clamped = tx != px or ty != py
+            gs.append((pz, n, mean2d, conic, radius, clamped))
+        gs.sort(key=lambda item: (item[0], item[1]))
+        for i in range(height):
+            for j in range(width):
+                T, acc = 1.0, [0.0] * 5
+                for pz, n, (mx, my), (a, bb, c), radius, clamped in gs:
+                    dx, dy = mx - (j + 0.5), my - (i + 0.5)
+                    if abs(dx) > radius or abs(dy) > radius:
+                        continue
+                    power = 0.5 * (a * dx * dx + c * dy * dy) + bb * dx * dy
+                    if power < 0:
+                        continue
+                    a_ = min(0.999, float(opacities[b, n]) * math.exp(-power))
+                    if a_ < 1 / 255:
+                        continue
+                    next_T = T * (1 - a_)
+                    if next_T <= 1e-4:
+                        stats["stopped"] += 1
+                        break
+                    w = a_ * T
+                    for k, f in enumerate(colors[b, n].tolist() + [pz, 1.0]):
+                        acc[k] += w * f
+                    stats["clamped"] += clamped
+                    T = next_T
+                rgb[b, :, i, j] = torch.tensor(acc[:3], dtype=torch.float64) + T * background[b]
+                depth[b, 0, i, j] = acc[3] / max(acc[4], 1e-10)
+                alpha[b, 0, i, j] = acc[4]
+    return rgb, depth, alpha, stats
+
+
+def _splat_grads(render, scene, cotangents, names=SPLAT_ARGS):
+    """Gradients of sum(output * cotangent) with respect to scene[names]."""
+    leaves = {k: scene[k].detach().clone().requires_grad_(k in names) for k in SPLAT_ARGS}
+    out = render(**{**scene, **leaves})
+    loss = sum((o * c).sum() for o, c in zip(out, cotangents))
+    return out, torch.autograd.grad(loss, [leaves[k] for k in names])
+
+
+def _one_gaussian(p_cam, scale, opacity, W=13, H=9, fx=10.0, fy=11.0, cx=6.3, cy=4.1,
+            dtype=torch.float64, quat=(1.0, 0.0, 0.0, 0.0)):
+    """One Gaussian at camera-frame point p_cam, identity camera pose."""
+    scale = torch.as_tensor(scale, dtype=dtype).expand(3)
+    return dict(means=torch.tensor([[p_cam]], dtype=dtype),
+                quats=torch.tensor([[quat]], dtype=dtype), scales=scale.reshape(1, 1, 3).clone(),
+                opacities=torch.tensor([[opacity]], dtype=dtype),
+                colors=torch.tensor([[[0.2, 0.5, 0.9]]], dtype=dtype),
+                viewmats=torch.eye(4, dtype=dtype)[None],
+                Ks=torch.tensor([[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]], dtype=dtype),
+                width=W, height=H, background=torch.tensor([[0.1, 0.3, 0.7]], dtype=dtype))
+
+
+# Semantics -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_splat_matches_literal_loop(seed):
+    scene = _splat_scene(seed)
+    *ref, stats = _splat_loop_reference(**scene)
+    out = splat.rasterize(**scene)
+    for o, r in zip(out, ref):
+        assert (o - r).abs().max() < 1e-9
+    assert stats["stopped"] > 0 and stats["clamped"] > 0            # the scene exercises both rules
+    assert ref[2].max() > 0.9 and ref[2].min() < 0.1
+
+
+def test_splat_float32_matches_literal_loop():
+    scene = _splat_scene(3)
+    *ref, _ = _splat_loop_reference(**scene)
+    scene32 = {k: v.float() if torch.is_tensor(v) else v for k, v in scene.items()}
+    for o, r in zip(splat.rasterize(**scene32), ref):
+        assert (o.double() - r).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_splat_matches_dense_forward_and_gradients(seed):
+    scene = splat.bench_scene(3, 300, 40, seed=seed)
+    scene["height"] = 28
+    scene["Ks"][:, 0, 2], scene["Ks"][:, 1, 2] = 17.3, 11.8
+    scene["opacities"][:, :20], scene["scales"][:, :20] = 1.0, 0.1  # alpha clamped at 0.999
+    scene["background"] = torch.rand(3, 3)
+    gen = torch.Generator().manual_seed(seed)
+    cot = [torch.randn(3, c, 28, 40, generator=gen) for c in (3, 1, 1)]
+    out_t, g_t = _splat_grads(splat.rasterize, scene, cot, SPLAT_ARGS)
+    out_d, g_d = _splat_grads(splat.rasterize_dense, scene, cot, SPLAT_ARGS)
+    for a, b in zip(out_t, out_d):
+        assert (a - b).abs().max() <= 1e-5
+    assert out_d[2].max() > 0.99 and out_d[2].min() < 0.9
+    for name, a, b in zip(SPLAT_ARGS, g_t, g_d):
+        scale = b.abs().max()
+        assert scale > 0, name
+        assert (a - b).abs().max() <= 1e-4 * scale, name
+
+
+def test_splat_tile_size_does_not_change_the_image():
+    scene = _splat_scene(4, B=2, N=60, W=21, H=19)
+    outs = [splat.rasterize(**scene, tile_size=ts) for ts in (3, 8, 16, 32)]
+    for out in outs[1:]:
+        for a, b in zip(out, outs[0]):
+            assert torch.allclose(a, b, atol=1e-12, rtol=0)
+
+
+def test_splat_images_in_a_batch_are_independent():
+    scene = _splat_scene(5, B=3, N=30)
+    batched = splat.rasterize(**scene)
+    for b in range(3):
+        alone = splat.rasterize(**{k: v[b:b + 1] if torch.is_tensor(v) else v
+                                   for k, v in scene.items()})
+        for a, c in zip(alone, batched):
+            assert torch.allclose(a[0], c[b], atol=1e-12, rtol=0)
+
+
+def test_splat_gradcheck():
+    scene = _one_gaussian((0.05, -0.02, 1.0), 0.1, 0.6, W=12, H=10)
+    extra = _one_gaussian((1.65, 0.33, 1.1), (0.5, 0.3, 0.4), 0.5, W=12, H=10,
+                          quat=(0.8, 0.1, -0.3, 0.2))
+    scene = {k: torch.cat([v, extra[k]], 1) if k in SPLAT_ARGS else v for k, v in scene.items()}
+    gen = torch.Generator().manual_seed(0)
+    more = {"means": torch.tensor([[[-0.1, 0.15, 1.5], [0.2, 0.1, 2.0], [-0.3, -0.2, 1.8]]]),
+            "quats": torch.randn(1, 3, 4, generator=gen),
+            "scales": torch.tensor([[[0.05, 0.1, 0.08], [0.2, 0.06, 0.1], [0.1, 0.1, 0.3]]]),
+            "opacities": torch.tensor([[0.7, 0.4, 0.8]]),
+            "colors": torch.rand(1, 3, 3, generator=gen)}
+    scene = {k: torch.cat([v, more[k].double()], 1) if k in SPLAT_ARGS else v
+             for k, v in scene.items()}
+    # The second Gaussian lies beside the view, where J is clamped, and reaches in.
+    mean2d = splat.project_gaussians(scene["means"], scene["quats"], scene["scales"],
+                                     scene["viewmats"], scene["Ks"], 12, 10)[0]
+    assert mean2d[0, 1, 0] > 12 + 0.3 * 6
+    inputs = tuple(scene[k].clone().requires_grad_() for k in SPLAT_ARGS + ("background",))
+
+    def f(*xs):
+        return splat.rasterize(**{**scene, **dict(zip(SPLAT_ARGS + ("background",), xs))})
+
+    without = splat.rasterize(**{k: v[:, [0, 2, 3, 4]] if k in SPLAT_ARGS else v
+                                 for k, v in scene.items()})
+    assert (f(*inputs)[2] - without[2]).abs().max() > 0.02
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
+
+
+def test_splat_gradient_is_zero_where_alpha_is_clamped():
+    for render in (splat.rasterize, splat.rasterize_dense):
+        grads = []
+        for o in (1.0, 0.9):                                        # centred on pixel (4, 6)
+            scene = _one_gaussian((0.02, 0.04, 1.0), 0.2, o, cx=6.3, cy=4.06)
+            scene["opacities"].requires_grad_()
+            render(**scene)[2][0, 0, 4, 6].backward()
+            grads.append(scene["opacities"].grad.item())
+        assert grads[0] == 0 and grads[1] > 0.5
+
+
+def test_splat_isotropic_gaussian_closed_form():
+    z, s, o, f = 2.0, 0.1, 0.7, 10.0
+    scene = _one_gaussian((0.0, 0.0, z), s, o, fx=f, fy=f)
+    rgb, depth, alpha = splat.rasterize(**scene)
+    var = (f * s / z) ** 2 + 0.3                                    # sigma_2d^2
+    radius = math.ceil(3 * math.sqrt(var))
+    i, j = torch.meshgrid(torch.arange(9.0, dtype=torch.float64) + 0.5,
+                          torch.arange(13.0, dtype=torch.float64) + 0.5, indexing="ij")
+    d_x, d_y = 6.3 - j, 4.1 - i
+    expect = o * torch.exp(-0.5 * (d_x ** 2 + d_y ** 2) / var)
+    inside = (d_x.abs() <= radius) & (d_y.abs() <= radius) & (expect >= 1 / 255)
+    expect = torch.where(inside, expect, 0.0)
+    assert alpha[0, 0, 4, 6] == alpha.max()                         # (6.5, 4.5) nearest (6.3, 4.1)
+    assert abs(alpha[0, 0, 4, 6] - o * math.exp(-0.5 * (0.2 ** 2 + 0.4 ** 2) / var)) < 1e-12
+    assert torch.allclose(alpha[0, 0], expect, atol=1e-12, rtol=0)
+    assert torch.allclose(depth[0, 0][inside], torch.full_like(depth[0, 0][inside], z))
+    colour = torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64)[:, None, None]
+    background = scene["background"][0, :, None, None]
+    assert torch.allclose(rgb[0], expect * colour + (1 - expect) * background)
+
+
+def test_splat_projection_matches_autograd_jacobian():
+    scene = _one_gaussian((0.15, -0.1, 1.3), (0.05, 0.12, 0.2), 0.5, quat=(0.9, 0.2, -0.4, 0.3))
+    R = torch.tensor([[0.8, -0.6, 0.0], [0.36, 0.48, -0.8], [0.48, 0.64, 0.6]], dtype=torch.float64)
+    V = torch.eye(4, dtype=torch.float64)
+    V[:3, :3], V[:3, 3] = R, torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
+    p_world = R.T @ (scene["means"][0, 0] - V[:3, 3])               # lands at p_cam again
+    mean2d, conic, depth, _, valid = splat.project_gaussians(
+        p_world.reshape(1, 1, 3), scene["quats"], scene["scales"], V[None], scene["Ks"], 13, 9)
+    fx, fy, cx, cy = 10.0, 11.0, 6.3, 4.1
+    pixel = lambda p: torch.stack([fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy])  # noqa: E731
+    p_cam = R @ p_world + V[:3, 3]
+    J = torch.autograd.functional.jacobian(pixel, p_cam)            # (2, 3)
+    Rq, S = _quat_rotation(scene["quats"][0, 0]), torch.diag(scene["scales"][0, 0])
+    cov = J @ R @ Rq @ S @ S @ Rq.T @ R.T @ J.T + 0.3 * torch.eye(2, dtype=torch.float64)
+    inv = torch.linalg.inv(cov)
+    assert valid.all() and torch.allclose(depth[0, 0], p_cam[2])
+    assert torch.allclose(mean2d[0, 0], pixel(p_cam))
+    assert torch.allclose(conic[0, 0], torch.stack([inv[0, 0], inv[0, 1], inv[1, 1]]))
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_splat_jacobian_is_clamped_beside_the_view(side):
+    fx, cx, W = 10.0, 3.0, 13                                       # principal point off-centre
+    p = torch.tensor([side * 2.5, 0.2, 1.0], dtype=torch.float64)
+    scene = _one_gaussian(tuple(p.tolist()), (0.3, 0.1, 0.2), 0.5, fx=fx, cx=cx, W=W)
+    _, conic, _, _, _ = splat.project_gaussians(scene["means"], scene["quats"], scene["scales"],
+                                                scene["viewmats"], scene["Ks"], W, 9)
+    lim = (W - cx) / fx + 0.3 * 0.5 * W / fx if side > 0 else -(cx / fx + 0.3 * 0.5 * W / fx)
+
+    def conic_with(u):
+        J = torch.tensor([[fx, 0, -fx * u], [0, 11.0, -11.0 * 0.2]], dtype=torch.float64)
+        cov = J @ torch.diag(torch.tensor([0.09, 0.01, 0.04], dtype=torch.float64)) @ J.T
+        inv = torch.linalg.inv(cov + 0.3 * torch.eye(2, dtype=torch.float64))
+        return torch.stack([inv[0, 0], inv[0, 1], inv[1, 1]])
+
+    assert torch.allclose(conic[0, 0], conic_with(lim))
+    assert not torch.allclose(conic[0, 0], conic_with(p[0].item()), rtol=1e-3)
+
+
+def test_splat_non_square_image_and_principal_point():
+    for (x, y), (row, col) in (((0.6, -0.1), (3, 11)), ((-0.2, 0.3), (6, 3))):
+        scene = _one_gaussian((x, y, 1.0), 0.01, 0.9, W=17, H=10, fx=9.0, fy=8.0, cx=5.7, cy=4.2)
+        alpha = splat.rasterize(**scene)[2][0, 0]
+        assert col == math.floor(9.0 * x + 5.7) and row == math.floor(8.0 * y + 4.2)
+        assert alpha.argmax() == row * 17 + col
+
+
+# Exactness: nothing is dropped ---------------------------------------------------
+
+def _gaussians_on_one_pixel(n, opacity, dtype=torch.float64):
+    """n tiny Gaussians centred exactly on pixel (row 2, column 5), at distinct depths."""
+    z = torch.linspace(1.0, 3.0, n, dtype=dtype)
+    gen = torch.Generator().manual_seed(n)
+    zero = torch.zeros(n, dtype=dtype)
+    return dict(means=torch.stack([zero, zero, z], -1)[None],
+                quats=torch.tensor([1.0, 0, 0, 0], dtype=dtype).repeat(1, n, 1),
+                scales=torch.full((1, n, 3), 1e-4, dtype=dtype),
+                opacities=torch.full((1, n), opacity, dtype=dtype),
+                colors=torch.rand(1, n, 3, generator=gen, dtype=dtype),
+                viewmats=torch.eye(4, dtype=dtype)[None],
+                Ks=torch.tensor([[[10.0, 0, 5.5], [0, 10.0, 2.5], [0, 0, 1]]], dtype=dtype),
+                width=11, height=6)
+
+
+def test_splat_many_gaussians_on_one_pixel_are_all_drawn():
+    n, o = 600, 0.01
+    scene = _gaussians_on_one_pixel(n, o)
+    rgb, depth, alpha = splat.rasterize(**scene)
+    w = o * (1 - o) ** torch.arange(n, dtype=torch.float64)         # no early stop: T > 1e-4
+    assert abs(alpha[0, 0, 2, 5] - (1 - (1 - o) ** n)) < 1e-12
+    assert torch.allclose(rgb[0, :, 2, 5], w @ scene["colors"][0], atol=1e-12, rtol=0)
+    assert abs(depth[0, 0, 2, 5] - (w @ scene["means"][0, :, 2]) / w.sum()) < 1e-12
+    for a, b in zip(splat.rasterize(**scene), splat.rasterize_dense(**scene)):
+        assert torch.allclose(a, b, atol=1e-12, rtol=0)
+
+
+def test_splat_pixel_stops_before_transmittance_reaches_1e_4():
+    scene = _gaussians_on_one_pixel(30, 0.5)
+    rgb, _, alpha = splat.rasterize(**scene)
+    drawn = 13                                                      # 0.5^13 > 1e-4 >= 0.5^14
+    w = 0.5 ** torch.arange(1, drawn + 1, dtype=torch.float64)
+    assert abs(alpha[0, 0, 2, 5] - (1 - 0.5 ** drawn)) < 1e-12
+    assert torch.allclose(rgb[0, :, 2, 5], w @ scene["colors"][0, :drawn], atol=1e-12, rtol=0)
+    for o2, T_after in ((0.9905, 0.95e-4), (0.9895, 1.05e-4)):      # just below / above 1e-4
+        scene = _gaussians_on_one_pixel(3, 0.5)
+        scene["opacities"][0, :2] = torch.tensor([0.99, o2], dtype=torch.float64)
+        rgb, _, alpha = splat.rasterize(**scene)
+        drawn = 1 if T_after <= 1e-4 else 2                         # the third never is
+        assert abs(alpha[0, 0, 2, 5] - (0.99 if drawn == 1 else 1 - T_after)) < 1e-12
+        w = torch.tensor([0.99, 0.01 * o2], dtype=torch.float64)[:drawn]
+        assert torch.allclose(rgb[0, :, 2, 5], w @ scene["colors"][0, :drawn], atol=1e-12, rtol=0)
+
+
+# Degenerate input ------------------------------------------------------------------
+
+def test_splat_degenerate_gaussians_are_finite_and_culled_ones_get_zero_gradient():
+    p = [(0.0, 0.0, -1.0), (0.0, 0.0, 0.01), (0.05, 0.0, 0.005), (0.1, 0.0, 1.0),
+         (-0.1, 0.05, 1.0), (0.0, 0.1, 1.0), (1e6, 0.0, 1.0), (0.02, -0.03, 0.8), (0.0, 0.0, 1e11)]
+    s = [0.05, 0.05, 0.05, 1e-8, 1e3, 0.05, 0.05, 0.04, 0.05]
+    o = [0.5, 0.5, 0.5, 0.5, 0.3, 0.0, 0.5, 0.6, 0.5]
+    culled = [0, 2, 5, 6, 8]                                  # behind, near, o = 0, aside, far
+    for dtype in (torch.float32, torch.float64):
+        parts = [_one_gaussian(pi, si, oi, dtype=dtype) for pi, si, oi in zip(p, s, o)]
+        scene = {k: torch.cat([part[k] for part in parts], 1) if k in SPLAT_ARGS else v
+                 for k, v in parts[0].items()}
+        scene["quats"][0, 3] = 0.0                                  # zero quaternion: identity
+        cot = [torch.ones(1, c, 9, 13, dtype=dtype) for c in (3, 1, 1)]
+        for render in (splat.rasterize, splat.rasterize_dense):
+            out, grads = _splat_grads(render, scene, cot)
+            assert all(torch.isfinite(x).all() for x in (*out, *grads))
+            assert out[2].max() > 0.3                               # the live ones are drawn
+            for name, g in zip(SPLAT_ARGS, grads):
+                assert (g[0, culled] == 0).all(), name
+            assert grads[0][0, 7].abs().sum() > 0 and grads[3][0, 7] != 0
+
+
+def test_splat_needle_whose_2d_determinant_rounds_to_zero_is_culled():
+    needle = _one_gaussian((0.0, 0.0, 1.0), (1e3, 1e-6, 1e-6), 0.5, dtype=torch.float32,
+                     quat=(math.cos(0.35), 0.0, 0.0, math.sin(0.35)))
+    other = _one_gaussian((0.1, 0.1, 1.2), 0.05, 0.5, dtype=torch.float32)
+    scene = {k: torch.cat([needle[k], other[k]], 1) if k in SPLAT_ARGS else v
+             for k, v in needle.items()}
+    valid = splat.project_gaussians(scene["means"], scene["quats"], scene["scales"],
+                                    scene["viewmats"], scene["Ks"], 13, 9)[-1]
+    assert valid.tolist() == [[False, True]]                        # det(Sigma_2d) <= 0 in float32
+    for render in (splat.rasterize, splat.rasterize_dense):
+        out, grads = _splat_grads(render, scene, [torch.ones(1, c, 9, 13) for c in (3, 1, 1)])
+        assert all(torch.isfinite(x).all() for x in (*out, *grads)) and out[2].max() > 0.3
+        assert all((g[0, 0] == 0).all() and (g[0, 1] != 0).any() for g in grads)
+
+
+@pytest.mark.parametrize("n_live", [0, None])
+def test_splat_empty_scene_is_background(n_live):
+    scene = _splat_scene(6, B=2, N=5)
+    if n_live == 0:
+        scene = {k: v[:, :0] if k in SPLAT_ARGS else v for k, v in scene.items()}
+    else:                                                           # all behind the cameras
+        scene["viewmats"] = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+        scene["means"][..., 2] = -scene["means"][..., 2].abs() - 0.1
+    for render in (splat.rasterize, splat.rasterize_dense):
+        out, grads = _splat_grads(render, scene, [torch.ones(2, c, 12, 16, dtype=torch.float64)
+                                            for c in (3, 1, 1)])
+        rgb, depth, alpha = out
+        assert (alpha == 0).all() and (depth == 0).all()
+        assert torch.equal(rgb, scene["background"][:, :, None, None].expand(-1, -1, 12, 16))
+        assert all((g == 0).all() for g in grads)
+    black = splat.rasterize(**{**scene, "background": None})[0]
+    assert torch.equal(black, torch.zeros(2, 3, 12, 16, dtype=torch.float64))
+
+
+# Spherical harmonics and cameras --------------------------------------------------------
+
+def test_sh_degree_zero_ignores_direction():
+    gen = torch.Generator().manual_seed(0)
+    sh = torch.zeros(2, 50, 4, 3)
+    sh[:, :, 0] = 4 * torch.randn(2, 50, 3, generator=gen)
+    means, centres = torch.randn(2, 50, 3, generator=gen), torch.randn(2, 3, generator=gen)
+    expect = (splat.SH_C0 * sh[:, :, 0] + 0.5).clamp_min(0)
+    assert (expect == 0).any() and (expect > 1).any()
+    assert torch.allclose(splat.sh_to_color(sh, means, centres), expect)
+
+
+def test_sh_degree_one_by_hand():
+    sh = torch.tensor([0.3, -0.2, 0.5, 0.7])[None, None, :, None].repeat(1, 4, 1, 3)
+    sh[..., 1] *= -1
+    centre = torch.tensor([[1.0, 2.0, 3.0]])
+    d = torch.tensor([[0, 0, 2.0], [3.0, 0, 0], [0, -5.0, 0], [1.0, 2.0, -2.0]])
+    c0, c1 = 0.28209479177387814, 0.4886025119029199
+    expect = torch.tensor([c0 * 0.3 + c1 * 0.5,                     # (0, 0, 1): + z sh2
+                           c0 * 0.3 - c1 * 0.7,                     # (1, 0, 0): - x sh3
+                           c0 * 0.3 - c1 * 0.2,                     # (0, -1, 0): - y sh1
+                           c0 * 0.3 + c1 * (0.2 * 2 - 0.5 * 2 - 0.7) / 3]) + 0.5
+    out = splat.sh_to_color(sh, (centre + d)[None], centre)
+    assert torch.allclose(out[0, :, 0], expect)
+    assert torch.allclose(out[0, :, 1], (1 - expect).clamp_min(0))  # negated coefficients
+
+
+def test_camera_centers():
+    R = _quat_rotation(torch.tensor([0.3, -0.5, 0.2, 0.8], dtype=torch.float64))
+    V = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    V[:, :3, :3], V[:, :3, 3] = R, torch.tensor([[0.5, -1.0, 2.0], [0.0, 0.0, 0.0]])
+    c = splat.camera_centers(V)
+    in_camera = (V[:, :3, :3] @ c[..., None]).squeeze(-1) + V[:, :3, 3]
+    assert torch.allclose(in_camera, torch.zeros(2, 3, dtype=torch.float64))
+    assert c[0].norm() > 1 and torch.equal(c[1], torch.zeros(3, dtype=torch.float64))
+
+
+# Bad input -----------------------------------------------------------------------------
+
+def test_splat_bad_input_raises_value_error_naming_the_argument():
+    good = _splat_scene(7, B=2, N=4)
+    cases = [("quats", {"quats": good["quats"][..., :3]}),
+             ("viewmats", {"viewmats": good["viewmats"][:1]}),
+             ("means", {"means": good["means"].index_fill(1, torch.tensor([1]), math.nan)}),
+             ("Ks", {"Ks": good["Ks"].index_fill(1, torch.tensor([0]), 0.0)}),
+             ("width", {"width": 0}), ("height", {"height": -3}), ("width", {"width": 4.5}),
+             ("opacities", {"opacities": good["opacities"][..., None]}),
+             ("background", {"background": good["background"][:, :2]}),
+             ("colors", {"colors": good["colors"].long()})]
+    for render in (splat.rasterize, splat.rasterize_dense):
+        render(**good)
+        for name, change in cases:
+            with pytest.raises(ValueError, match=name):
+                render(**{**good, **change})
+    zeros = functools.partial(torch.zeros, dtype=torch.float64)
+    splat.sh_to_color(zeros(2, 4, 4, 3), good["means"], zeros(2, 3))
+    with pytest.raises(ValueError, match="sh"):
+        splat.sh_to_color(zeros(2, 4, 3, 3), good["means"], zeros(2, 3))
+    with pytest.raises(ValueError, match="cam_centers"):
+        splat.sh_to_color(zeros(2, 4, 4, 3), good["means"], zeros(3, 3))
+    with pytest.raises(ValueError, match="viewmats"):               # float32 next to float64
+        splat.rasterize(**{**good, "viewmats": good["viewmats"].float()})
+
+
+# ==================================================================== model.py
+INSTRUCTIONS = ["Pick up the red block.", "place the blue block on the plate", "push the green block left"]
+VOCAB = model.Tokenizer.build(INSTRUCTIONS)
+HEAD_VARIANTS = ("current", "uncoupled", "coupled", "full")
+TOKEN_VARIANTS = ("tokens",) + HEAD_VARIANTS
+
+
+def tiny_cfg(variant="full", **kw):
+    sizes = dict(image_size=16, stem_layers=2, stem_channels=8, d_model=32, n_layers=2, n_heads=2, head_dim=16,
+                 d_expert=32, max_text_len=8, n_state_tokens=4, n_pred_tokens=2, horizons=(2, 4), field_size=8,
+                 field_dim=16, chunk=4)
+    return model.ModelConfig(variant=variant, vocab=VOCAB, **{**sizes, **kw})
+
+
+def random_rigid(gen, dtype=torch.float32):
+    """A world-to-camera matrix with a random rotation and a camera ~1 m from the origin."""
+    q, _ = torch.linalg.qr(torch.randn(3, 3, generator=gen, dtype=dtype))
+    q = q * torch.sign(torch.linalg.det(q))  # proper rotation
+    T = torch.eye(4, dtype=dtype)
+    T[:3, :3] = q
+    T[:3, 3] = torch.tensor([0.0, 0.0, 1.0], dtype=dtype) + 0.1 * torch.randn(3, generator=gen, dtype=dtype)
+    return T
+
+
+def make_batch(cfg, B=2, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    s = cfg.image_size
+    K = torch.tensor([[1.1 * s, 0, s / 2], [0, 0.9 * s, s / 2], [0, 0, 1.0]])
+    return {"rgb": torch.rand(B, cfg.n_views, 3, s, s, generator=gen),
+            "state": 0.1 * torch.randn(B, cfg.state_dim, generator=gen),
+            "instruction": [INSTRUCTIONS[b % len(INSTRUCTIONS)] for b in range(B)],
+            "K": K.expand(B, cfg.n_views, 3, 3).clone(),
+            "viewmat": torch.stack([torch.stack([random_rigid(gen) for _ in range(cfg.n_views)]) for _ in range(B)]),
+            "actions": torch.randn(B, cfg.chunk, cfg.action_dim, generator=gen)}
+
+
+def make_policy(cfg, seed=0):
+    """A Policy whose zero-initialised weights (adaRMSNorm modulation, future residual) are made random, so that every
+    pathway is live from the start: with zero gates the expert would ignore the prefix and no test could see it."""
+    torch.manual_seed(seed)
+    policy = model.Policy(cfg)
+    zero_init = [b.mod for b in policy.expert.layers] + [policy.expert.final_mod]
+    if policy.head is not None and hasattr(policy.head, "delta"):
+        zero_init.append(policy.head.delta[-1])
+    with torch.no_grad():
+        for m in zero_init:
+            assert bool((m.weight == 0).all()), "the model's zero init changed; update this helper"
+            m.weight.normal_(0, 0.1), m.bias.normal_(0, 0.1)
+    return policy
+
+
+def flat_world(world):
+    """Every tensor of a head output, in a fixed order."""
+    out = [v for k, v in sorted(world.items()) if torch.is_tensor(v)]
+    return out + [v for k, v in sorted(world.get("future", {}).items()) if v is not None]
+
+
+@pytest.mark.parametrize("variant", model.VARIANTS)
+def test_shapes_every_variant(variant):
+    cfg = tiny_cfg(variant)
+    policy, batch = make_policy(cfg), make_batch(cfg, B=3)
+    B, Ha, A, V, f, Hn = 3, cfg.chunk, cfg.action_dim, cfg.n_views, cfg.field_size, cfg.n_pred_tokens
+    N = V * f * f
+    out = policy(batch)
+    assert out["v"].shape == out["u"].shape == (B, Ha, A)
+    assert policy.sample_actions(batch).shape == (B, Ha, A)
+    if not cfg.has_head:
+        assert out["world"] is None and policy.head is None
+        return
+    w = out["world"]
+    assert w["means"].shape == (B, N, 3) and w["quats"].shape == (B, N, 4) and w["scales"].shape == (B, N, 3)
+    assert w["opacities"].shape == (B, N) and w["sh"].shape == (B, N, 4, 3) and w["depth"].shape == (B, V, f, f)
+    assert bool((w["depth"] >= cfg.depth_min).all() and (w["depth"] <= cfg.depth_max).all())
+    assert torch.allclose(w["quats"].norm(dim=-1), torch.ones(B, N), atol=1e-5)
+    assert bool((w["opacities"] > 0).all() and (w["opacities"] < 1).all() and (w["scales"] > 0).all())
+    if not cfg.has_future:
+        assert "future" not in w
+        return
+    fut = w["future"]
+    assert fut["means"].shape == (B, Hn, N, 3) and fut["quats"].shape == (B, Hn, N, 4)
+    assert fut["scales"].shape == (B, Hn, N, 3) and fut["opacities"].shape == (B, Hn, N)
+    assert fut["sh"].shape == (B, Hn, N, 4, 3)
+    if variant == "uncoupled":
+        assert fut["delta"] is None and fut["gate"] is None
+        assert not torch.allclose(fut["scales"][:, 0], w["scales"])  # its own Gaussians, not inherited
+        return
+    assert fut["delta"].shape == (B, Hn, N, 3) and fut["gate"].shape == (B, Hn, N)
+    gate = fut["gate"]
+    if variant == "coupled":
+        assert torch.equal(gate, torch.ones_like(gate))
+    else:
+        assert bool((gate > 0).all() and (gate < 1).all()) and gate.std() > 0
+    assert torch.allclose(fut["means"], w["means"][:, None] + gate[..., None] * fut["delta"])  # eq:future_center
+    assert not torch.allclose(fut["means"][:, 0], w["means"])
+    for k in ("quats", "scales", "opacities", "sh"):  # eq:future_world: inherited
+        assert torch.equal(fut[k], w[k][:, None].expand_as(fut[k]))
+
+
+def test_unknown_variant_raises():
+    with pytest.raises(ValueError, match="pi05"):
+        tiny_cfg("gaussiandream")
+
+
+@pytest.mark.parametrize("variant", ("pi05", "tokens", "full"))
+def test_prefix_never_sees_expert_tokens(variant):
+    cfg = tiny_cfg(variant)
+    policy, batch = make_policy(cfg), make_batch(cfg)
+    captured = []
+    policy.backbone.norm.register_forward_hook(lambda m, i, o: captured.append(o.detach().clone()))
+    noise = torch.randn(2, cfg.chunk, cfg.action_dim)
+    out1 = policy(batch, noise=noise, time=torch.tensor([0.3, 0.7]))
+    out2 = policy(batch, noise=noise + 1.0, time=torch.tensor([0.9, 0.1]))  # other noisy actions and times
+    assert not torch.allclose(out1["v"], out2["v"])
+    assert len(captured) == 2 and torch.equal(captured[0], captured[1])  # H^VL, H^S, H^P unchanged
+    if cfg.has_head:
+        assert all(torch.equal(a, b) for a, b in zip(flat_world(out1["world"]), flat_world(out2["world"])))
+    prefix = policy.encode(batch)
+    kv = [(k.clone(), v.clone()) for k, v in prefix.kv]
+    policy.velocity(prefix, noise, torch.tensor([0.5, 0.5]))
+    assert all(torch.equal(k, k0) and torch.equal(v, v0) for (k, v), (k0, v0) in zip(prefix.kv, kv))  # cache intact
+
+
+@pytest.mark.parametrize("variant", TOKEN_VARIANTS)
+def test_world_tokens_condition_the_expert(variant):
+    cfg = tiny_cfg(variant)
+    policy, batch = make_policy(cfg), make_batch(cfg)
+    noise, t = torch.randn(2, cfg.chunk, cfg.action_dim), torch.tensor([0.4, 0.8])
+    v0 = policy(batch, noise=noise, time=t)["v"]
+    for param in (policy.world.state, policy.world.pred):
+        with torch.no_grad():
+            param.add_(1.0)
+        assert not torch.allclose(policy(batch, noise=noise, time=t)["v"], v0, atol=1e-5)
+        with torch.no_grad():
+            param.sub_(1.0)
+    moved = dict(batch, viewmat=batch["viewmat"].clone())
+    moved["viewmat"][:, 0, :3, 3] += 0.2  # calibrated ray embedding of the agentview
+    assert not torch.allclose(policy(moved, noise=noise, time=t)["v"], v0, atol=1e-5)
+
+
+def test_pi05_has_no_world_tokens_and_ignores_calibration():
+    cfg = tiny_cfg("pi05")
+    policy, batch = make_policy(cfg), make_batch(cfg)
+    assert policy.world is None and policy.param_counts()["world tokens"] == 0
+    prefix = policy.encode(batch)
+    assert prefix.h_s is None and prefix.h_p is None
+    assert prefix.mask.shape[1] == 2 * (16 // 4) ** 2 + cfg.max_text_len
+    moved = dict(batch, viewmat=batch["viewmat"] + 0.1)
+    noise = torch.randn(2, cfg.chunk, cfg.action_dim)
+    assert torch.equal(policy.sample_actions(batch, noise), policy.sample_actions(moved, noise))
+
+
+@pytest.mark.parametrize("variant", ("pi05", "full"))
+def test_kv_cached_sampling_equals_uncached(variant):
+    cfg = tiny_cfg(variant)
+    policy, obs = make_policy(cfg), make_batch(cfg)
+    noise = torch.randn(2, cfg.chunk, cfg.action_dim)
+    cached = policy.sample_actions(obs, noise=noise, num_steps=7)
+    with torch.no_grad():  # reference: recompute the whole prefix at every Euler step, t from 1 down to 0
+        x, dt = noise.clone(), -1.0 / 7
+        for i in range(7):
+            x = x + dt * policy.velocity(policy.encode(obs), x, torch.full((2,), 1.0 + i * dt))
+    assert torch.allclose(cached, x, atol=1e-5, rtol=0)
+    assert not torch.allclose(cached, policy.sample_actions(obs, noise=noise, num_steps=3), atol=1e-4)
+
+
+@pytest.mark.parametrize("variant", ("current", "full"))
+def test_deploy_drops_head_and_keeps_actions(variant):
+    cfg = tiny_cfg(variant)
+    policy, obs = make_policy(cfg), make_batch(cfg)
+    policy.set_normalization([0.1, 0, 0.3, 0.02], [0.2, 0.1, 0.1, 0.01], [0, 0.01, 0, 0], [0.01, 0.02, 0.01, 1])
+    deployed = policy.deploy()
+    assert any(k.startswith("head.") for k in policy.state_dict())
+    assert not any("head" in k for k in deployed.state_dict())
+    assert deployed.head is None and not deployed.training and not deployed.cfg.has_head
+    assert deployed.param_counts()["head"] == 0 < policy.param_counts()["head"]
+    assert deployed.world is not None and deployed(dict(obs))["world"] is None
+    noise = torch.randn(2, cfg.chunk, cfg.action_dim)
+    assert torch.equal(policy.sample_actions(obs, noise), deployed.sample_actions(obs, noise))
+    rebuilt = model.Policy(model.ModelConfig(**dataclasses.asdict(deployed.cfg)))  # checkpoint round trip
+    rebuilt.load_state_dict(deployed.state_dict())
+    assert torch.equal(rebuilt.sample_actions(obs, noise), deployed.sample_actions(obs, noise))
+
+
+def test_unprojection_inverts_pinhole_projection():
+    gen = torch.Generator().manual_seed(1)
+    B, V, h, w, size = 2, 2, 8, 8, 64
+    K = torch.zeros(B, V, 3, 3, dtype=torch.float64)
+    K[..., 0, 0], K[..., 1, 1] = 60 + 10 * torch.rand(B, V, generator=gen), 50 + 10 * torch.rand(B, V, generator=gen)
+    K[..., 0, 2], K[..., 1, 2], K[..., 2, 2] = 31.0, 33.5, 1.0
+    viewmat = torch.stack([torch.stack([random_rigid(gen, torch.float64) for _ in range(V)]) for _ in range(B)])
+    depth = 0.2 + 1.5 * torch.rand(B, V, h, w, generator=gen, dtype=torch.float64)
+    X = model.unproject(depth, K, viewmat, size)  # (B, V, h, w, 3) world
+    cam = torch.einsum("bvij,bvhwj->bvhwi", viewmat, F.pad(X, (0, 1), value=1.0))[..., :3]
+    pix = torch.einsum("bvij,bvhwj->bvhwi", K, cam)
+    u, v = pix[..., 0] / pix[..., 2], pix[..., 1] / pix[..., 2]
+    cols = torch.arange(w, dtype=torch.float64) * 8 + 4.5  # centre of pixel c*s + s//2, s = 64 / 8
+    rows = torch.arange(h, dtype=torch.float64) * 8 + 4.5
+    assert torch.allclose(cam[..., 2], depth, atol=1e-5, rtol=0)
+    assert torch.allclose(u, cols.expand_as(u), atol=1e-5, rtol=0)
+    assert torch.allclose(v, rows[:, None].expand_as(v), atol=1e-5, rtol=0)
+    assert not torch.allclose(X[:, 0], X[:, 1], atol=1e-2)  # each view's extrinsics are used
+
+
+def test_head_centres_are_unprojected_depth():
+    cfg = tiny_cfg("current")
+    policy, batch = make_policy(cfg), make_batch(cfg)
+    w = policy(batch)["world"]
+    expect = model.unproject(w["depth"], batch["K"], batch["viewmat"], cfg.image_size).reshape(2, -1, 3)
+    assert torch.allclose(w["means"], expect, atol=1e-6)  # (view, row, col) order
+
+
+def test_flow_matching_overfits_tiny_batch():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a tiny model is overhead-bound: one thread beats two busy shared cores
+    try:
+        cfg = tiny_cfg("tokens")
+        torch.manual_seed(0)
+        policy, batch = model.Policy(cfg), make_batch(cfg, B=4, seed=3)
+        gen, reps = torch.Generator().manual_seed(7), 8  # fixed evaluation draws of noise and time
+        eval_batch = {k: v * reps if isinstance(v, list) else v.repeat(reps, *[1] * (v.dim() - 1))
+                      for k, v in batch.items()}
+        eval_noise = torch.randn(4 * reps, cfg.chunk, cfg.action_dim, generator=gen)
+        eval_time = torch.rand(4 * reps, generator=gen)
+
+        def eval_loss():
+            with torch.no_grad():
+                out = policy(eval_batch, noise=eval_noise, time=eval_time)
+            return F.mse_loss(out["v"], out["u"]).item()
+
+        before, steps = eval_loss(), 800
+        opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, 3e-3, total_steps=steps, pct_start=0.1)
+        for _ in range(steps):
+            out = policy(batch)  # random noise and Beta time: the real flow-matching objective
+            loss = F.mse_loss(out["v"], out["u"])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+        after = eval_loss()
+    finally:
+        torch.set_num_threads(threads)
+    assert after < before / 10, (before, after)
+
+
+def test_tokenizer_unseen_words_and_truncation():
+    assert VOCAB[:2] == ("<pad>", "<unk>") and "pick" in VOCAB and "block." not in VOCAB and "Pick" not in VOCAB
+    tok = model.Tokenizer(VOCAB, max_len=4)
+    ids, mask = tok.encode(["PICK up, the zorblax!", "", "place the blue block on the plate"])
+    assert ids.shape == mask.shape == (3, 4) and ids.dtype == torch.long
+    assert ids[0].tolist() == [VOCAB.index("pick"), VOCAB.index("up"), VOCAB.index("the"), 1]  # unseen -> unk
+    assert mask[0].all() and not mask[1].any() and ids[1].tolist() == [0, 0, 0, 0]
+    assert ids[2].tolist() == [VOCAB.index(w) for w in ("place", "the", "blue", "block")]  # truncated
+    cfg = tiny_cfg("tokens")
+    policy, batch = make_policy(cfg), make_batch(cfg)
+    batch["instruction"] = ["stack the purple cube", "?!"]
+    assert torch.isfinite(policy.sample_actions(batch)).all()
+
+
+def test_sampling_deterministic_given_noise():
+    cfg = tiny_cfg("full")
+    policy, obs = make_policy(cfg), make_batch(cfg)
+    noise = torch.randn(2, cfg.chunk, cfg.action_dim)
+    a = policy.sample_actions(obs, noise=noise)
+    assert torch.equal(a, policy.sample_actions(obs, noise=noise.clone()))
+    assert not torch.allclose(a, policy.sample_actions(obs, noise=noise + 0.5))
+
+
+def test_future_keys_never_enter_the_policy():
+    cfg = tiny_cfg("full")
+    policy, obs = make_policy(cfg), make_batch(cfg)
+    noise = torch.randn(2, cfg.chunk, cfg.action_dim)
+    extra = dict(obs, future_rgb=torch.rand(2, 2, 2, 3, 16, 16), future_depth=torch.rand(2, 2, 2, 16, 16),
+                 future_K=obs["K"][:, None].repeat(1, 2, 1, 1, 1) * 2, future_viewmat=torch.rand(2, 2, 2, 4, 4),
+                 flow=torch.rand(2, 2, 2, 16, 16, 3), static=torch.ones(2, 2, 2, 16, 16, dtype=torch.bool))
+    assert torch.equal(policy.sample_actions(obs, noise), policy.sample_actions(extra, noise))
+    t = torch.tensor([0.2, 0.6])
+    out, out_extra = policy(obs, noise=noise, time=t), policy(extra, noise=noise, time=t)
+    assert torch.equal(out["v"], out_extra["v"])
+    assert all(torch.equal(a, b) for a, b in zip(flat_world(out["world"]), flat_world(out_extra["world"])))
+
+
+def test_normalization_lives_in_the_policy():
+    cfg = tiny_cfg("tokens")
+    policy, obs = make_policy(cfg), make_batch(cfg)
+    noise = torch.randn(2, cfg.chunk, cfg.action_dim)
+    base = policy.sample_actions(obs, noise)
+    mean, std = torch.tensor([0.1, -0.2, 0.3, 0.0]), torch.tensor([0.01, 0.02, 0.03, 1.0])
+    policy.set_normalization(torch.zeros(4), torch.ones(4), mean, std)
+    assert torch.allclose(policy.sample_actions(obs, noise), base * std + mean, atol=1e-6)  # raw units out
+    assert torch.equal(policy.state_dict()["action_std"], std)
+    policy.set_normalization(torch.full((4,), 0.5), torch.full((4,), 0.05), mean, std)  # state normalised inside
+    assert not torch.allclose((policy.sample_actions(obs, noise) - mean) / std, base, atol=1e-4)
+    with pytest.raises(ValueError):
+        policy.set_normalization(torch.zeros(4), torch.zeros(4), mean, std)
+
+
+def test_config_validation_and_round_trip():
+    cfg = tiny_cfg("coupled")
+    assert model.ModelConfig(**{**dataclasses.asdict(cfg), "vocab": list(cfg.vocab)}) == cfg
+    assert (cfg.has_world_tokens, cfg.has_head, cfg.has_future, cfg.gating) == (True, True, True, False)
+    assert not tiny_cfg("pi05").has_world_tokens and tiny_cfg("full").gating and not tiny_cfg("tokens").has_head
+    with pytest.raises(AssertionError):
+        tiny_cfg(n_state_tokens=5)
+    with pytest.raises(AssertionError):
+        tiny_cfg(horizons=(1, 2, 3))
+
+def test_head_unprojection_inverts_splat_projection():
+    """Tiny opaque Gaussians at the unprojected field pixels render the known depth map back at those pixels."""
+    gen = torch.Generator().manual_seed(3)
+    f, size = 8, 64
+    K = torch.tensor([[70.0, 0, 31.0], [0, 72.0, 33.5], [0, 0, 1]], dtype=torch.float64).expand(1, 1, 3, 3)
+    viewmat = random_rigid(gen, torch.float64)[None, None]
+    depth = 0.3 + torch.rand(1, 1, f, f, generator=gen, dtype=torch.float64)
+    means = model.unproject(depth, K, viewmat, size).reshape(1, -1, 3)  # (1, 64, 3)
+    N = means.shape[1]
+    quats = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(1, N, 4)
+    _, rendered, alpha = splat.rasterize(means, quats, torch.full((1, N, 3), 1e-5, dtype=torch.float64),
+                                         torch.full((1, N), 0.99, dtype=torch.float64),
+                                         torch.rand(1, N, 3, dtype=torch.float64), viewmat[:, 0], K[:, 0], size, size)
+    s = size // f
+    at = rendered[0, 0, s // 2::s, s // 2::s]                            # each Gaussian's source pixel
+    assert torch.allclose(at, depth[0, 0], atol=1e-9) and bool((alpha[0, 0, s // 2::s, s // 2::s] > 0.9).all())
+
+
+# ==================================================================== losses.py
 
 
 def test_ssim_identity_closed_form_and_symmetry():
@@ -252,12 +1055,6 @@ def test_terms_switch_off_and_nonfinite_loss_is_loud():
 
 
 # ==================================================================== train.py and evaluate.py
-import json  # noqa: E402
-import os  # noqa: E402
-
-import evaluate  # noqa: E402
-import model  # noqa: E402
-import train  # noqa: E402
 
 
 @pytest.fixture(scope="module")

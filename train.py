@@ -41,7 +41,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     ema: float = 0.999           # decay of the weight EMA used for evaluation
     shift_pad: int = 4           # random-shift augmentation of the policy's images, pixels
-    render_batch: int = 4        # samples of the batch whose worlds are rendered each step
+    render_batch: int = 2        # samples of the batch whose worlds are decoded and rendered each step
     render_horizons: int = 1     # horizon slots rendered each step (drawn at random from the 4)
     render_size: int = 32        # supervision images are rendered at this size (targets area-downsampled)
     seed: int = 0
@@ -121,6 +121,47 @@ class Demos:
                           "flow": per_gauss(flow), "flow_valid": per_gauss(src(A["valid"])),
                           "static": per_gauss(static)}
         return targets
+
+
+def train_step(policy, opt, demos, cfg, weights, rng, device):
+    """One optimiser step on a random batch; the head decodes and renders only the first render_batch samples."""
+    idx = rng.integers(0, demos.n, cfg.batch_size)
+    batch = to_device(demos.policy_batch(idx, rng, cfg.shift_pad), device)
+    targets, world_index = {}, None
+    if policy.cfg.has_head:
+        targets = to_device(demos.world_targets(idx[:cfg.render_batch], rng, cfg, policy.cfg.has_future), device)
+        world_index = torch.arange(cfg.render_batch, device=device)
+    loss, terms, _ = losses.total_loss(policy(batch, world_index=world_index), targets, weights)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+    opt.step()
+    return loss.detach(), terms
+
+
+def bench(cfg, variants, steps=8):
+    """Median training-step time of each variant at the same batch size, interleaved in one run."""
+    files = sim.collect(min(cfg.episodes, 40), seed=cfg.data_seed, out_dir=cfg.data_dir, verbose=False)
+    vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
+    rng, times, runs = np.random.default_rng(0), {v: [] for v in variants}, {}
+    for v in variants:
+        mcfg = model.ModelConfig(variant=v, vocab=vocab)
+        policy = model.Policy(mcfg)
+        runs[v] = (policy, torch.optim.AdamW(policy.parameters(), lr=cfg.lr))
+    demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
+    for p, _ in runs.values():
+        p.set_normalization(*demos.stats())
+    for i in range(steps + 2):                                           # 2 warm-up rounds
+        for v in variants:
+            t0 = time.perf_counter()
+            train_step(*runs[v], demos, cfg, losses.LossWeights(), rng, torch.device("cpu"))
+            if i >= 2:
+                times[v].append(time.perf_counter() - t0)
+    base = np.median(times[variants[0]])
+    print(f"| variant | ms / training step (batch {cfg.batch_size}, median of {steps}) | ratio to {variants[0]} |")
+    print("|---|---|---|")
+    for v in variants:
+        print(f"| {v} | {np.median(times[v]) * 1e3:.0f} | {np.median(times[v]) / base:.2f} |")
 
 
 def random_shift(rgb, pad, rng):
@@ -237,21 +278,11 @@ def train(cfg, weights, resume=False, model_overrides=None):
         t0 = time.time()
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
-        idx = rng.integers(0, demos.n, cfg.batch_size)
-        batch = to_device(demos.policy_batch(idx, rng, cfg.shift_pad), device)
-        targets = {}
-        if mcfg.has_head:
-            targets = to_device(demos.world_targets(idx[:cfg.render_batch], rng, cfg, mcfg.has_future), device)
-        out_ = policy(batch, world_index=torch.arange(cfg.render_batch, device=device) if mcfg.has_head else None)
         try:
-            loss, terms, _ = losses.total_loss(out_, targets, weights)
+            loss, terms = train_step(policy, opt, demos, cfg, weights, rng, device)
         except FloatingPointError as e:
             last = f"{ckpt_path} (step {saved['step']})" if saved["step"] is not None else "none yet"
             raise SystemExit(f"training stopped at step {step + 1}: {e}. Last good checkpoint: {last}") from e
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-        opt.step()
         with torch.no_grad():
             for e, p in zip(ema.state_dict().values(), policy.state_dict().values()):
                 e.copy_(e * cfg.ema + p * (1 - cfg.ema) if e.is_floating_point() else p)
@@ -330,6 +361,7 @@ def parse_args(argv=None):
     p.add_argument("--device", default="", help="cpu or cuda (default: cuda when present)")
     p.add_argument("--resume", action="store_true", help="continue from <out>/ckpt.pt")
     p.add_argument("--tiny", action="store_true", help="seconds-long smoke run (tests)")
+    p.add_argument("--bench", action="store_true", help="time a training step of every variant and stop")
     return p.parse_args(argv)
 
 
@@ -337,6 +369,9 @@ def main(argv=None):
     args = parse_args(argv)
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)})
+    if args.bench:
+        bench(cfg, model.VARIANTS)
+        return
     overrides = None
     if args.tiny:
         cfg = tiny(cfg)

@@ -1,0 +1,504 @@
+"""
+GaussianDream++ policy at teaching scale (paper Sec. 3).
+
+A PaliGemma-style prefix [image tokens, language tokens, World State Tokens Z^S, World Prediction Tokens Z^P] runs
+through a bidirectional transformer (eq:world_backbone). A pi0/pi0.5-style flow-matching Action Expert with its own,
+smaller weights attends to that prefix layer by layer and turns a robot-state token and noisy action tokens into a
+velocity (eq:world_conditioned_action). During training only, the World Representation Head decodes H^S into a dense
+pixel-aligned field of 3D Gaussians, the Current World G_t, and H^P into Future Worlds G_{t+h} that move the same
+Gaussians (eq:state_decode .. eq:future_world). Rendering and losses live in splat.py / losses.py; `deploy()` drops
+the head. `python model.py --bench` prints parameter counts, action-chunk latency and training-step time.
+"""
+import argparse
+import dataclasses
+import math
+import re
+import statistics
+import time
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+VARIANTS = ("pi05", "tokens", "current", "uncoupled", "coupled", "full")
+PAD, UNK = "<pad>", "<unk>"
+
+
+@dataclass
+class ModelConfig:
+    variant: str = "full"           # one of VARIANTS: which ablation row of the paper's Table (structure only)
+    deployed: bool = False          # True once deploy() has dropped the World Representation Head
+    image_size: int = 64            # H = W of each view, pixels
+    n_views: int = 2                # views, ordered ("agentview", "wrist")
+    state_dim: int = 4              # robot state: gripper xyz (m) + finger gap (m)
+    action_dim: int = 4             # action: delta xyz (m per step) + gripper command in [-1, 1]
+    chunk: int = 8                  # H_a, actions per predicted chunk
+    d_model: int = 128              # backbone width
+    n_layers: int = 4               # transformer layers (backbone and expert alike, so attention can be joint)
+    n_heads: int = 4                # attention heads (shared by backbone and expert)
+    head_dim: int = 32              # width of one head (shared by backbone and expert)
+    d_expert: int = 64              # Action Expert width
+    mlp_ratio: int = 4              # MLP hidden width / model width
+    init_std: float = 0.02          # std of the normal init of linear layers, embeddings and learned tokens
+    stem_channels: int = 32         # channels of the conv stem
+    stem_layers: int = 3            # stride-2 3x3 convs in the stem: image_size / 2**stem_layers tokens per side
+    vocab: tuple = (PAD, UNK)       # word vocabulary (Tokenizer.build), index 0 pad, 1 unk
+    max_text_len: int = 16          # language tokens (longer instructions are truncated)
+    n_state_tokens: int = 16        # N_s World State Tokens, a perfect square (sqrt x sqrt spatial grid)
+    n_pred_tokens: int = 4          # N_p World Prediction Tokens, one per horizon slot
+    horizons: tuple = (2, 4, 6, 8)  # prediction horizons in control steps, len == n_pred_tokens
+    field_size: int = 16            # Gaussians per view side, pixel-aligned with the image
+    field_dim: int = 64             # channels C of the Gaussian feature field F^G
+    depth_min: float = 0.05         # metres, lower end of the bounded depth activation
+    depth_max: float = 2.0          # metres, upper end of the bounded depth activation
+    scale_log_range: float = 3.0    # Gaussian scale = one field-pixel footprint * exp(+-scale_log_range * tanh(.))
+    flow_steps: int = 10            # Euler steps of the flow-matching sampler
+    time_beta: tuple = (1.5, 1.0)   # flow time t ~ Beta(a, b) during training (pi0)
+    time_eps: float = 0.001         # t = Beta * (1 - time_eps) + time_eps, keeps t away from 0
+    min_period: float = 4e-3        # shortest period of the sinusoidal time / slot embedding (pi0)
+    max_period: float = 4.0         # longest period of the sinusoidal time / slot embedding (pi0)
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; valid variants: {', '.join(VARIANTS)}")
+        self.vocab, self.horizons = tuple(self.vocab), tuple(self.horizons)  # lists after a JSON round trip
+        grid = math.isqrt(self.n_state_tokens)
+        up = self.field_size // grid
+        assert grid * grid == self.n_state_tokens, "n_state_tokens must be a perfect square"
+        assert len(self.horizons) == self.n_pred_tokens, "one horizon per World Prediction Token"
+        assert up * grid == self.field_size and up & (up - 1) == 0, "field_size = grid * a power of 2"
+        assert self.image_size % 2 ** self.stem_layers == 0, "image_size must be divisible by 2**stem_layers"
+        assert self.vocab[:2] == (PAD, UNK), "vocab must start with (pad, unk)"
+
+    @property
+    def has_world_tokens(self):
+        return self.variant != "pi05"
+
+    @property
+    def has_head(self):
+        return self.variant in ("current", "uncoupled", "coupled", "full") and not self.deployed
+
+    @property
+    def has_future(self):
+        return self.variant in ("uncoupled", "coupled", "full")
+
+    @property
+    def gating(self):
+        return self.variant == "full"
+
+
+class Tokenizer:
+    """Word-level tokenizer. Teaching scale: stands in for Gemma's SentencePiece."""
+
+    def __init__(self, vocab, max_len):
+        self.index = {w: i for i, w in enumerate(vocab)}
+        self.max_len = max_len
+
+    @staticmethod
+    def words(text):
+        return re.sub(r"[^\w\s]", " ", text.lower()).split()
+
+    @staticmethod
+    def build(instructions):
+        return (PAD, UNK) + tuple(sorted({w for s in instructions for w in Tokenizer.words(s)}))
+
+    def encode(self, texts):
+        ids = torch.zeros(len(texts), self.max_len, dtype=torch.long)  # (B, L), 0 = pad
+        for b, text in enumerate(texts):
+            words = Tokenizer.words(text)[: self.max_len]
+            ids[b, : len(words)] = torch.tensor([self.index.get(w, 1) for w in words], dtype=torch.long)
+        return ids, ids != 0  # (B, L), (B, L) True where a real word
+
+
+def sinusoid(x, dim, min_period, max_period):
+    """(...,) -> (..., dim) sine-cosine embedding of a scalar (pi0's posemb_sincos)."""
+    period = min_period * (max_period / min_period) ** torch.linspace(0, 1, dim // 2, device=x.device, dtype=x.dtype)
+    angle = 2 * math.pi * x[..., None] / period  # (..., dim/2)
+    return torch.cat([angle.sin(), angle.cos()], -1)
+
+
+def camera_rays(K, viewmat, h, w, image_size):
+    """World-frame rays of an h x w grid of cells over each view's image: cell (r, c) looks through the centre of
+    image pixel (r * s + s // 2, c * s + s // 2), s = image_size / h, so that pixel's exact depth and 3D flow
+    supervise it. Returns origins (B,V,1,1,3) and directions (B,V,h,w,3), one unit = one metre of camera z."""
+    s = image_size // h
+    assert s * h == image_size and image_size // w == s, "the field must tile the image"
+    rows = torch.arange(h, device=K.device, dtype=K.dtype) * s + s // 2 + 0.5
+    cols = torch.arange(w, device=K.device, dtype=K.dtype) * s + s // 2 + 0.5
+    v, u = torch.meshgrid(rows, cols, indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], -1)  # (h, w, 3) homogeneous pixel centres
+    cam = pix @ torch.linalg.inv(K)[:, :, None].transpose(-1, -2)  # (B, V, h, w, 3) camera frame
+    c2w = torch.linalg.inv(viewmat)[:, :, None]  # (B, V, 1, 4, 4) camera-to-world
+    return c2w[..., None, :3, 3], (cam / cam[..., 2:]) @ c2w[..., :3, :3].transpose(-1, -2)
+
+
+def unproject(depth, K, viewmat, image_size):
+    """Field pixel (r, c) of view v at camera-z depth -> world point. depth (B,V,h,w) -> (B,V,h,w,3).
+    eq:depth_unprojection"""
+    origin, direction = camera_rays(K, viewmat, *depth.shape[-2:], image_size)  # (B,V,1,1,3), (B,V,h,w,3)
+    return origin + depth[..., None] * direction
+
+
+class Block(nn.Module):
+    """Pre-norm transformer layer. The backbone's has plain RMSNorm; the expert's (adaptive) has adaRMSNorm on the
+    flow time (pi0.5: scale, shift and a zero-initialised residual gate) and also attends to the backbone's keys and
+    values of the same layer, which the backbone never attends back to."""
+
+    def __init__(self, cfg, width, adaptive):
+        super().__init__()
+        inner = cfg.n_heads * cfg.head_dim
+        self.n_heads = cfg.n_heads
+        self.norm1 = nn.RMSNorm(width, elementwise_affine=not adaptive)
+        self.qkv = nn.Linear(width, 3 * inner, bias=False)
+        self.proj = nn.Linear(inner, width, bias=False)
+        self.norm2 = nn.RMSNorm(width, elementwise_affine=not adaptive)
+        self.mlp = nn.Sequential(nn.Linear(width, cfg.mlp_ratio * width), nn.GELU(approximate="tanh"),
+                                 nn.Linear(cfg.mlp_ratio * width, width))
+        self.mod = nn.Linear(width, 6 * width) if adaptive else None
+
+    def forward(self, x, mask, cond=None, prefix_kv=None):
+        s1, b1, g1, s2, b2, g2 = (0, 0, 1, 0, 0, 1) if self.mod is None else self.mod(cond)[:, None].chunk(6, -1)
+        qkv = self.qkv(self.norm1(x) * (1 + s1) + b1).unflatten(-1, (3, self.n_heads, -1))  # (B, L, 3, h, hd)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (B, h, L, hd)
+        kv = (k, v)
+        if prefix_kv is not None:
+            k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)  # (B, h, Lp + L, hd)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (B, h, L, hd)
+        x = x + g1 * self.proj(a.transpose(1, 2).flatten(2))
+        x = x + g2 * self.mlp(self.norm2(x) * (1 + s2) + b2)
+        return x, kv
+
+
+class Backbone(nn.Module):
+    """The "PaliGemma" prefix encoder (eq:world_backbone). Teaching scale: a small transformer trained from scratch
+    with learned absolute positions stands in for Gemma-2B, a strided conv stem for SigLIP; no pretrained weights."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        d, c, g = cfg.d_model, cfg.stem_channels, cfg.image_size // 2 ** cfg.stem_layers
+        convs = [m for i in range(cfg.stem_layers) for m in (nn.Conv2d(3 if i == 0 else c, c, 3, 2, 1), nn.GELU())]
+        self.stem = nn.Sequential(*convs, nn.Conv2d(c, d, 1))  # shared by all views
+        self.img_pos = nn.Parameter(torch.randn(g * g, d) * cfg.init_std)  # 2D grid position embedding
+        self.view_emb = nn.Parameter(torch.randn(cfg.n_views, d) * cfg.init_std)
+        self.text_emb = nn.Embedding(len(cfg.vocab), d)
+        self.text_pos = nn.Parameter(torch.randn(cfg.max_text_len, d) * cfg.init_std)
+        self.layers = nn.ModuleList(Block(cfg, d, adaptive=False) for _ in range(cfg.n_layers))
+        self.norm = nn.RMSNorm(d)
+
+    def forward(self, rgb, ids, text_mask, world=None):
+        B, V = rgb.shape[:2]
+        feat = self.stem(rgb.flatten(0, 1) * 2 - 1).unflatten(0, (B, V))  # (B, V, d, g, g), [0,1] -> [-1,1]
+        img = feat.flatten(3).transpose(2, 3) + self.img_pos + self.view_emb[:V, None]  # (B, V, g*g, d)
+        x = [img.flatten(1, 2), self.text_emb(ids) + self.text_pos]  # (B, V*g*g, d), (B, L, d)
+        mask = [torch.ones(B, x[0].shape[1], dtype=torch.bool, device=rgb.device), text_mask]
+        if world is not None:
+            x.append(world)  # (B, N_s + N_p, d)
+            mask.append(torch.ones(B, world.shape[1], dtype=torch.bool, device=rgb.device))
+        x, mask = torch.cat(x, 1), torch.cat(mask, 1)  # (B, Lp, d), (B, Lp)
+        kv = []
+        for block in self.layers:
+            x, kv_l = block(x, mask)  # bidirectional over the whole prefix
+            kv.append(kv_l)
+        return self.norm(x), kv, mask, feat
+
+
+class WorldTokens(nn.Module):
+    """Z^S and Z^P (eq:world_tokens). State tokens: one learned token per cell of a sqrt x sqrt grid over the agentview
+    image, plus a calibrated ray embedding (world-frame Pluecker ray through the cell centre, through an MLP).
+    Prediction tokens: one learned token per horizon slot plus a fixed sinusoidal embedding of that horizon."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.state = nn.Parameter(torch.randn(cfg.n_state_tokens, cfg.d_model) * cfg.init_std)  # (N_s, d)
+        self.ray_mlp = nn.Sequential(nn.Linear(6, cfg.d_model), nn.GELU(), nn.Linear(cfg.d_model, cfg.d_model))
+        self.pred = nn.Parameter(torch.randn(cfg.n_pred_tokens, cfg.d_model) * cfg.init_std)  # (N_p, d)
+        h = torch.tensor(cfg.horizons, dtype=torch.float32)
+        self.register_buffer("slot", sinusoid(h / h.max(), cfg.d_model, cfg.min_period, cfg.max_period), False)
+
+    def forward(self, K, viewmat):
+        B, g = K.shape[0], math.isqrt(self.cfg.n_state_tokens)
+        origin, direction = camera_rays(K[:, :1], viewmat[:, :1], g, g, self.cfg.image_size)  # agentview
+        direction = F.normalize(direction[:, 0].flatten(1, 2), dim=-1)  # (B, N_s, 3) unit, world frame
+        origin = origin[:, 0, 0].expand_as(direction)  # (B, N_s, 3) camera centre
+        ray = torch.cat([direction, torch.cross(origin, direction, dim=-1)], -1)  # (B, N_s, 6) Pluecker
+        z_s = self.state + self.ray_mlp(ray)  # (B, N_s, d)
+        z_p = (self.pred + self.slot).expand(B, -1, -1)  # (B, N_p, d)
+        return torch.cat([z_s, z_p], 1)  # (B, N_s + N_p, d)
+
+
+class ActionExpert(nn.Module):
+    """pi0/pi0.5 Action Expert (eq:world_conditioned_action): a robot-state token and H_a noisy action tokens; each
+    layer's queries attend to [backbone K/V of that layer, expert K/V]. World tokens reach it only through this
+    attention: no world-to-action projector. Teaching scale: width d_expert instead of pi0's 300M-parameter Gemma."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        de = cfg.d_expert
+        self.cfg = cfg
+        self.state_in = nn.Linear(cfg.state_dim, de)
+        self.action_in = nn.Linear(cfg.action_dim, de)
+        self.pos = nn.Parameter(torch.randn(1 + cfg.chunk, de) * cfg.init_std)  # (1 + H_a, de)
+        self.time_mlp = nn.Sequential(nn.Linear(de, de), nn.SiLU(), nn.Linear(de, de), nn.SiLU())
+        self.layers = nn.ModuleList(Block(cfg, de, adaptive=True) for _ in range(cfg.n_layers))
+        self.norm = nn.RMSNorm(de, elementwise_affine=False)
+        self.final_mod = nn.Linear(de, 2 * de)
+        self.out = nn.Linear(de, cfg.action_dim)
+
+    def forward(self, state, x_t, t, kv, prefix_mask):
+        B = x_t.shape[0]
+        cond = self.time_mlp(sinusoid(t, self.cfg.d_expert, self.cfg.min_period, self.cfg.max_period))  # (B, de)
+        x = torch.cat([self.state_in(state)[:, None], self.action_in(x_t)], 1) + self.pos  # (B, 1 + H_a, de)
+        mask = torch.cat([prefix_mask, torch.ones(B, x.shape[1], dtype=torch.bool, device=x.device)], 1)
+        for block, kv_l in zip(self.layers, kv):
+            x, _ = block(x, mask, cond, kv_l)
+        scale, shift = self.final_mod(cond)[:, None].chunk(2, -1)  # (B, 1, de) each
+        return self.out(self.norm(x[:, 1:]) * (1 + scale) + shift)  # (B, H_a, A)
+
+
+class GaussianDecoder(nn.Module):
+    """H_geo and H_app (eq:gaussian_attributes) on a feature field: one Gaussian per field pixel, centre unprojected
+    from its metric depth (eq:depth_unprojection). Returns the Gaussians flattened in (view, row, col) order."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        C = cfg.field_dim
+        self.cfg = cfg
+        self.geo = nn.Sequential(nn.Conv2d(C, C, 3, padding=1), nn.GELU())  # F^G -> F^geo
+        self.geo_out = nn.Conv2d(C, 1 + 3 + 4 + 1, 1)  # depth, scale, quaternion, opacity
+        self.app = nn.Sequential(nn.Conv2d(2 * C, C, 1), nn.GELU(), nn.Conv2d(C, 4 * 3, 1))  # degree-1 SH, RGB
+
+    def forward(self, field, img_feat, K, viewmat):
+        cfg, (B, V) = self.cfg, field.shape[:2]
+        f_geo = self.geo(field.flatten(0, 1))  # (B*V, C, f, f)
+        raw = self.geo_out(f_geo).unflatten(0, (B, V)).permute(0, 1, 3, 4, 2)  # (B, V, f, f, 9)
+        d_raw, s_raw, q_raw, o_raw = raw.split([1, 3, 4, 1], -1)
+        depth = cfg.depth_min + (cfg.depth_max - cfg.depth_min) * torch.sigmoid(d_raw[..., 0])  # (B, V, f, f)
+        focal = (K[..., 0, 0] + K[..., 1, 1]) / 2  # (B, V) pixels
+        footprint = depth.detach() * (cfg.image_size / cfg.field_size) / focal[..., None, None]  # (B, V, f, f) m
+        scales = footprint[..., None] * torch.exp(cfg.scale_log_range * torch.tanh(s_raw))  # (B, V, f, f, 3)
+        identity = torch.tensor([1.0, 0.0, 0.0, 0.0], device=raw.device, dtype=raw.dtype)
+        quats = F.normalize(q_raw + identity, dim=-1)  # (B, V, f, f, 4) wxyz, identity at init
+        app_in = torch.cat([f_geo.detach(), img_feat.flatten(0, 1)], 1)  # sg[F^geo] fused with image features
+        sh = self.app(app_in).unflatten(0, (B, V)).permute(0, 1, 3, 4, 2)  # (B, V, f, f, 12)
+        means = unproject(depth, K, viewmat, cfg.image_size)  # (B, V, f, f, 3) one world frame for all views
+        return {"means": means.reshape(B, -1, 3),  # (B, N, 3), eq:current_world
+                "quats": quats.reshape(B, -1, 4),  # (B, N, 4)
+                "scales": scales.reshape(B, -1, 3),  # (B, N, 3)
+                "opacities": torch.sigmoid(o_raw).reshape(B, -1),  # (B, N)
+                "sh": sh.reshape(B, -1, 4, 3),  # (B, N, 4, 3) [DC, 3 degree-1 coefficients] x RGB
+                "depth": depth}  # (B, V, f, f)
+
+
+class WorldHead(nn.Module):
+    """World Representation Head W_psi (eq:world_head), training only: H^S -> Current World, H^P -> Future Worlds."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        d, C = cfg.d_model, cfg.field_dim
+        self.cfg = cfg
+        self.view_emb = nn.Parameter(torch.randn(cfg.n_views, d) * cfg.init_std)
+        ups = [m for _ in range(int(math.log2(cfg.field_size // math.isqrt(cfg.n_state_tokens))))
+               for m in (nn.Upsample(scale_factor=2), nn.Conv2d(C, C, 3, padding=1), nn.GELU())]
+        self.d_state = nn.Sequential(nn.Conv2d(d, C, 1), *ups)  # D_state: (d, grid, grid) -> (C, f, f)
+        self.img_proj = nn.Conv2d(d, C, 1)  # current-image (stem) features for H_app
+        self.current = GaussianDecoder(cfg)
+        if cfg.has_future:
+            self.horizon_emb = nn.Parameter(torch.randn(cfg.n_pred_tokens, d) * cfg.init_std)  # e_h
+            self.pred_proj = nn.Linear(d, C)
+            if cfg.variant == "uncoupled":
+                self.future = GaussianDecoder(cfg)  # each horizon regenerates its own Gaussians (depth on current rays)
+            else:  # H_delta: an MLP on [F^G_i, H^P_h + e_h], first layer split so the F^G part is computed once
+                self.field_proj = nn.Linear(C, C)
+                self.delta = nn.Sequential(nn.GELU(), nn.Linear(C, 3 + cfg.gating))
+
+    def forward(self, h_state, h_pred, img_feat, K, viewmat):
+        cfg, B, g = self.cfg, h_state.shape[0], math.isqrt(self.cfg.n_state_tokens)
+        V, Hn, f = cfg.n_views, cfg.n_pred_tokens, cfg.field_size
+        grid = h_state.transpose(1, 2).unflatten(2, (g, g))  # (B, d, g, g), Grid(H^S)
+        grid = grid[:, None] + self.view_emb[:, :, None, None]  # (B, V, d, g, g)
+        field = self.d_state(grid.flatten(0, 1)).unflatten(0, (B, V))  # (B, V, C, f, f) F^G, eq:state_decode
+        img = self.img_proj(img_feat.flatten(0, 1))  # (B*V, C, g, g), projected before the (linear) resampling
+        img = F.interpolate(img, size=(f, f), mode="bilinear", align_corners=False).unflatten(0, (B, V))  # (B,V,C,f,f)
+        world = self.current(field, img, K, viewmat)
+        if not cfg.has_future:
+            return world
+        cond = self.pred_proj(h_pred + self.horizon_emb)  # (B, Hn, C) from H^P_h and e_h
+        if cfg.variant == "uncoupled":
+            field_h = field[:, None] + cond[:, :, None, :, None, None]  # (B, Hn, V, C, f, f)
+            rep = lambda x: x[:, None].expand(B, Hn, *x.shape[1:]).flatten(0, 1)  # (B*Hn, ...)
+            fut = self.future(field_h.flatten(0, 1), rep(img), rep(K), rep(viewmat))
+            fut = {k: v.unflatten(0, (B, Hn)) for k, v in fut.items() if k != "depth"}  # (B, Hn, N, ...)
+            world["future"] = {**fut, "delta": None, "gate": None}
+            return world
+        feat = self.field_proj(field.permute(0, 1, 3, 4, 2).reshape(B, 1, -1, cfg.field_dim))  # (B, 1, N, C) F^G_i
+        out = self.delta(feat + cond[:, :, None])  # (B, Hn, N, 3 + gating)
+        delta = out[..., :3]  # (B, Hn, N, 3) metres, eq:future_residual
+        gate = torch.sigmoid(out[..., 3]) if cfg.gating else torch.ones_like(out[..., 0])  # (B, Hn, N) m in [0,1]
+        keep = lambda x: x[:, None].expand(B, Hn, *x.shape[1:])  # (B, Hn, N, ...) inherited, eq:future_world
+        world["future"] = {"means": world["means"][:, None] + gate[..., None] * delta,  # eq:future_center
+                           "quats": keep(world["quats"]), "scales": keep(world["scales"]),
+                           "opacities": keep(world["opacities"]), "sh": keep(world["sh"]),
+                           "delta": delta, "gate": gate}
+        return world
+
+
+class Prefix(NamedTuple):
+    kv: list  # per layer (k, v), each (B, h, Lp, hd)
+    mask: torch.Tensor  # (B, Lp) key padding mask, True = attend
+    h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL
+    h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05
+    h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05
+    img_feat: torch.Tensor  # (B, V, d, g, g) stem features
+    state: torch.Tensor  # (B, S) normalised robot state
+
+
+class Policy(nn.Module):
+    """The policy: encode (prefix), velocity (expert), forward (training), sample_actions (inference), deploy."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.tokenizer = Tokenizer(cfg.vocab, cfg.max_text_len)
+        self.backbone = Backbone(cfg)
+        self.world = WorldTokens(cfg) if cfg.has_world_tokens else None
+        self.expert = ActionExpert(cfg)
+        self.head = WorldHead(cfg) if cfg.has_head else None
+        for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+        self.apply(self._init)
+        zero = [b.mod for b in self.expert.layers] + [self.expert.final_mod]  # adaRMSNorm modulation (pi0.5)
+        if self.head is not None and hasattr(self.head, "delta"):
+            zero.append(self.head.delta[-1])  # the future residual starts at zero motion
+        for m in zero:
+            nn.init.zeros_(m.weight), nn.init.zeros_(m.bias)
+        if self.world is not None:  # fan-in init, so that the calibrated ray embedding is felt from the first step
+            self.world.ray_mlp[0].reset_parameters(), self.world.ray_mlp[2].reset_parameters()
+
+    def _init(self, m):
+        if isinstance(m, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(m.weight, std=self.cfg.init_std)
+        if isinstance(m, nn.Linear) and m.bias is not None:
+            nn.init.zeros_(m.bias)
+
+    def set_normalization(self, state_mean, state_std, action_mean, action_std):
+        for name, x in zip(("state_mean", "state_std", "action_mean", "action_std"),
+                           (state_mean, state_std, action_mean, action_std)):
+            x = torch.as_tensor(x, dtype=torch.float32)
+            if name.endswith("std") and not bool((x > 0).all()):
+                raise ValueError(f"{name} must be positive, got {x.tolist()}")
+            getattr(self, name).copy_(x)
+
+    def encode(self, obs):
+        """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache."""
+        ids, text_mask = (x.to(obs["rgb"].device) for x in self.tokenizer.encode(obs["instruction"]))
+        world = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None
+        h, kv, mask, feat = self.backbone(obs["rgb"], ids, text_mask, world)
+        n_vl = h.shape[1] - (0 if world is None else world.shape[1])
+        h_s = h_p = None
+        if world is not None:
+            h_s, h_p = h[:, n_vl:].split([self.cfg.n_state_tokens, self.cfg.n_pred_tokens], 1)  # H^S, H^P
+        state = (obs["state"] - self.state_mean) / self.state_std  # (B, S)
+        return Prefix(kv, mask, h[:, :n_vl], h_s, h_p, feat, state)
+
+    def velocity(self, prefix, x_t, t):
+        """v(x_t, t | prefix), normalised action units. x_t (B, H_a, A), t (B,) -> (B, H_a, A)."""
+        return self.expert(prefix.state, x_t, t, prefix.kv, prefix.mask)
+
+    def forward(self, batch, noise=None, time=None, world_index=None):
+        """Training forward: flow-matching velocity and target, and (with a head) the decoded worlds of the
+        samples world_index (default all; decoding only the samples that will be rendered saves the head's cost)."""
+        prefix = self.encode(batch)
+        actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H_a, A)
+        noise = torch.randn_like(actions) if noise is None else noise  # (B, H_a, A)
+        if time is None:
+            a, b = (torch.tensor(x, device=actions.device) for x in self.cfg.time_beta)
+            time = torch.distributions.Beta(a, b).sample(actions.shape[:1])  # (B,)
+            time = time * (1 - self.cfg.time_eps) + self.cfg.time_eps
+        t = time[:, None, None]  # (B, 1, 1)
+        x_t = t * noise + (1 - t) * actions  # (B, H_a, A), t = 1 is pure noise
+        v = self.velocity(prefix, x_t, time)  # (B, H_a, A)
+        world = None
+        if self.head is not None:
+            i = slice(None) if world_index is None else world_index
+            world = self.head(prefix.h_s[i], prefix.h_p[i], prefix.img_feat[i], batch["K"][i], batch["viewmat"][i])
+        return {"v": v, "u": noise - actions, "world": world}
+
+    @torch.no_grad()
+    def sample_actions(self, obs, noise=None, num_steps=None):
+        """Euler integration of the flow from t = 1 (noise) to t = 0 over the cached prefix; raw-unit actions."""
+        num_steps = num_steps or self.cfg.flow_steps
+        prefix = self.encode(obs)  # prefix K/V computed once, reused by every step
+        B = obs["state"].shape[0]
+        x = torch.randn(B, self.cfg.chunk, self.cfg.action_dim, device=obs["state"].device) if noise is None else noise
+        for i in range(num_steps):
+            t = torch.full((B,), 1 - i / num_steps, device=x.device, dtype=x.dtype)
+            x = x - self.velocity(prefix, x, t) / num_steps  # dt = -1 / num_steps
+        return x * self.action_std + self.action_mean  # (B, H_a, A) raw units
+
+    def deploy(self):
+        """A new eval-mode Policy without the World Representation Head; the world tokens stay in the prefix."""
+        ref = next(self.parameters())
+        policy = Policy(dataclasses.replace(self.cfg, deployed=True)).to(ref.device, ref.dtype)
+        policy.load_state_dict({k: v for k, v in self.state_dict().items() if not k.startswith("head.")})
+        return policy.eval()
+
+    def param_counts(self):
+        parts = {"backbone": self.backbone, "world tokens": self.world, "expert": self.expert, "head": self.head}
+        counts = {k: sum(p.numel() for p in m.parameters()) if m is not None else 0 for k, m in parts.items()}
+        return {**counts, "total": sum(counts.values())}
+
+
+def dummy_batch(cfg, B, instruction="pick up the red block and place it on the plate"):
+    """Random inputs with a plausible camera rig (for the bench and tests): agentview 1 m back, wrist above."""
+    K = torch.tensor([[cfg.image_size, 0, cfg.image_size / 2], [0, cfg.image_size, cfg.image_size / 2], [0, 0, 1.0]])
+    viewmat = torch.eye(4).repeat(cfg.n_views, 1, 1)  # (V, 4, 4)
+    viewmat[:, 2, 3] = torch.linspace(1.0, 0.3, cfg.n_views)
+    return {"rgb": torch.rand(B, cfg.n_views, 3, cfg.image_size, cfg.image_size),
+            "state": torch.randn(B, cfg.state_dim) * 0.1, "instruction": [instruction] * B,
+            "K": K.expand(B, cfg.n_views, 3, 3).clone(), "viewmat": viewmat.expand(B, -1, -1, -1).clone(),
+            "actions": torch.randn(B, cfg.chunk, cfg.action_dim) * 0.01}
+
+
+def bench():
+    torch.set_num_threads(2)
+    torch.manual_seed(0)
+    vocab = Tokenizer.build(["pick up the red block and place it on the plate"])
+    base = Policy(ModelConfig(variant="pi05", vocab=vocab)).eval()
+    full = Policy(ModelConfig(variant="full", vocab=vocab))
+    deployed = full.deploy()
+    for name, p in (("pi05", base), ("full (training)", full), ("full (deployed)", deployed)):
+        print(f"params {name:16s} " + "  ".join(f"{k} {v / 1e6:.3f}M" for k, v in p.param_counts().items()))
+    obs, lat = dummy_batch(base.cfg, 1), {"pi05": [], "full": []}
+    for i in range(25):  # interleaved so that load from other processes hits both alike; first 5 are warm-up
+        for name, p in (("pi05", base), ("full", deployed)):
+            t0 = time.perf_counter()
+            p.sample_actions(obs)
+            if i >= 5:
+                lat[name].append(time.perf_counter() - t0)
+    m = {k: statistics.median(v) * 1e3 for k, v in lat.items()}
+    print(f"action chunk latency (B=1, {base.cfg.flow_steps} Euler steps, median of 20): "
+          f"pi05 {m['pi05']:.2f} ms, full (deployed) {m['full']:.2f} ms, ratio {m['full'] / m['pi05']:.3f}")
+    batch = dummy_batch(base.cfg, 32)
+    for name, p in (("pi05", base.train()), ("full", full)):
+        steps = []
+        for i in range(4):
+            t0 = time.perf_counter()
+            out = p(batch)
+            loss = F.mse_loss(out["v"], out["u"])
+            if out["world"] is not None:  # stand-in for the rendering losses: touch every head output
+                loss = loss + sum(v.mean() for v in out["world"].values() if torch.is_tensor(v))
+                loss = loss + sum(v.mean() for v in out["world"]["future"].values() if v is not None)
+            loss.backward()
+            steps.append(time.perf_counter() - t0)
+        print(f"train step (B=32, forward+backward, model only) {name}: {statistics.median(steps[1:]) * 1e3:.0f} ms")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    parser.add_argument("--bench", action="store_true", help="parameter counts, latency and training-step time")
+    if parser.parse_args().bench:
+        bench()
