@@ -92,8 +92,9 @@ def evaluate(policy, shifts, episodes, seed, level, exec_steps, out_dir, videos=
         if progress:
             print()
     rates = {}
+    pooled = [s for s in shifts if s != "standard"] or shifts             # LIBERO-Plus Overall: the shifts only
     for shift in [*shifts, "overall"]:
-        sel = [r["success"] for r in records if shift == "overall" or r["shift"] == shift]
+        sel = [r["success"] for r in records if r["shift"] in (pooled if shift == "overall" else [shift])]
         lo, hi = wilson(sum(sel), len(sel))
         rates[shift] = {"success": float(np.mean(sel)), "ci95": [lo, hi], "episodes": len(sel)}
     report = {"episodes": records, "rates": rates, "level": level, "exec_steps": exec_steps}
@@ -114,13 +115,16 @@ def print_table(report):
 
 def chunk_latency(policy, obs, repeats=30):
     """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm."""
-    batch = obs_to_batch(obs, next(policy.parameters()).device)
+    device = next(policy.parameters()).device
+    batch, sync = obs_to_batch(obs, device), (torch.cuda.synchronize if device.type == "cuda" else lambda: None)
     for _ in range(3):
         policy.sample_actions(batch)
     times = []
     for _ in range(repeats):
+        sync()
         t0 = time.perf_counter()
         policy.sample_actions(batch)
+        sync()
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
 
@@ -138,7 +142,7 @@ def latency(policy, pi05_ckpt):
         base = model.Policy(model.ModelConfig(**{**policy.cfg.__dict__, "variant": "pi05"})).deploy()
         name = "pi05 (same size, untrained)"
     obs, _ = sim.PickPlaceEnv().reset(seed=EVAL_SEED)
-    rows = [(name, base), (f"{policy.cfg.variant} (deployed)", policy)]
+    rows = [(name, base.to(next(policy.parameters()).device)), (f"{policy.cfg.variant} (deployed)", policy)]
     t = [chunk_latency(p, obs) for _, p in rows]
     print("| policy | prefix tokens | ms / action chunk | ratio |\n|---|---|---|---|")
     for (n, p), ti in zip(rows, t):
@@ -176,6 +180,8 @@ def main(argv=None):
         p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
     if not 1 <= args.level <= 5:
         p.error(f"--level must be in 1..5, got {args.level}")
+    if args.exec_steps < 1:
+        p.error(f"--exec-steps must be at least 1, got {args.exec_steps}")
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
     import train
     try:

@@ -7,8 +7,8 @@
          flow of each Gaussian against the exact flow of its source pixel and static consistency (eq:future_objective).
 
 A pixel without a surface (valid = False) is excluded from depth and alpha: missing depth is never read as
-"far" or "transparent". Every weight lives in LossWeights; a weight of 0 switches its term off and skips its
-computation (the supervision ablations). The renderer is splat.rasterize; nothing here knows about MuJoCo.
+"far" or "transparent". Every weight lives in LossWeights; a weight of 0 switches its term off (the
+supervision ablations) and skips computing that term (the render itself still runs while any image term is on). The renderer is splat.rasterize; nothing here knows about MuJoCo.
 """
 import math
 from dataclasses import dataclass
@@ -26,7 +26,7 @@ class LossWeights:
     rgb: float = 1.0       # lambda_rgb, L1 + D-SSIM photometric term (current and future)
     ssim: float = 0.2      # share of (1 - SSIM) inside L_rgb, as in 3DGS
     depth: float = 1.0     # lambda_depth, L1 metric depth in metres on valid pixels (current and future)
-    alpha: float = 0.5     # lambda_alpha, coverage: valid pixels must be opaque
+    alpha: float = 0.5     # lambda_alpha, coverage: valid pixels must be opaque (current only, as in the paper)
     reg: float = 0.1       # lambda_reg, penalty on Gaussian scales above reg_scale (keeps splats local)
     reg_scale: float = 0.05  # metres
     flow: float = 10.0     # lambda_flow, L1 in metres between m * delta_mu and the exact 3D flow (flows are cm)
@@ -73,8 +73,8 @@ def render(gauss, K, viewmat, size):
                            K, size, size)
 
 
-def render_terms(gauss, tgt, w, prefix):
-    """Render Gaussians (M,N,...) into M target images; return the RGB / depth / alpha terms that are on.
+def render_terms(gauss, tgt, w, prefix, alpha_term=True):
+    """Render Gaussians (M,N,...) into M target images; return the RGB / depth (/ alpha) terms that are on.
 
     tgt: "rgb" (M,3,S,S) in [0,1], "depth" (M,1,S,S) metres, "valid" (M,1,S,S) bool, "K" (M,3,3) at render
     size S, "viewmat" (M,4,4).
@@ -89,7 +89,7 @@ def render_terms(gauss, tgt, w, prefix):
         terms[f"{prefix}_rgb"] = rgb_loss(rgb, tgt["rgb"], w)
     if w.depth:
         terms[f"{prefix}_depth"] = masked_mean((depth - tgt["depth"]).abs(), tgt["valid"])
-    if w.alpha:
+    if w.alpha and alpha_term:
         terms[f"{prefix}_alpha"] = masked_mean(1 - alpha, tgt["valid"])
     return terms, (rgb, depth, alpha)
 
@@ -125,7 +125,7 @@ def future_loss(world, tgt, w):
         gauss = {k: fut[k][idx][:, slot].flatten(0, 1)[pairs] for k in ("means", "quats", "scales", "opacities", "sh")}
         keep = pairs.repeat_interleave(V)                                # (R*Hr*V,)
         img_tgt = {k: tgt[k][keep] for k in ("rgb", "depth", "valid", "K", "viewmat")}
-        terms, images = render_terms(repeat_views(gauss, V), img_tgt, w, "fut")
+        terms, images = render_terms(repeat_views(gauss, V), img_tgt, w, "fut", alpha_term=False)
     if fut.get("delta") is not None:                                     # residual futures (coupled, full)
         motion = (fut["gate"][..., None] * fut["delta"])[idx][:, slot]  # (R, Hr, N, 3) m * delta_mu
         ok = tgt["flow_valid"] & tgt["horizon_valid"][..., None]
@@ -133,7 +133,7 @@ def future_loss(world, tgt, w):
             terms["fut_flow"] = masked_mean((motion - tgt["flow"]).abs().sum(-1), ok)
         if w.stat:
             terms["fut_stat"] = masked_mean(motion.abs().sum(-1), ok & tgt["static"])
-    weights = {"rgb": w.rgb, "depth": w.depth, "alpha": w.alpha, "flow": w.flow, "stat": w.stat}
+    weights = {"rgb": w.rgb, "depth": w.depth, "flow": w.flow, "stat": w.stat}  # no alpha: eq:future_objective
     # w_h is uniform: every rendered (sample, horizon) image counts the same in the means above
     loss = sum(weights[k.split("_")[1]] * v for k, v in terms.items())
     return loss, terms, images

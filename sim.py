@@ -462,7 +462,6 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
     """
     os.makedirs(out_dir, exist_ok=True)
     env, files, failed, t0 = PickPlaceEnv("standard", image_size=image_size), [], 0, time.time()
-    noise_rng = np.random.default_rng(seed + 10_000_019)
     for ep in range(n_episodes):
         path = os.path.join(out_dir, f"ep_{seed + ep:06d}.npz")
         if os.path.exists(path):
@@ -470,6 +469,7 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
             continue
         obs, _ = env.reset(seed=seed + ep)
         obs = env._obs(segmentation=True)
+        noise_rng = np.random.default_rng([seed + ep, 2])                # per episode: caching never shifts it
         steps, done = [], False
         while not done:
             action = env.expert_action()

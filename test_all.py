@@ -1083,7 +1083,7 @@ def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
                         "--videos", "1", "--out", str(tmp_path)])
     report = json.load(open(tmp_path / "report.json"))
     assert rc == 0 and set(report["rates"]) == {*sim.SHIFTS, "overall"}
-    assert len(report["episodes"]) == len(sim.SHIFTS) and report["rates"]["overall"]["episodes"] == 8
+    assert len(report["episodes"]) == len(sim.SHIFTS) and report["rates"]["overall"]["episodes"] == 7  # shifts only
     assert all(os.path.getsize(tmp_path / f"{s}_{evaluate.EVAL_SEED}.mp4") > 0 for s in sim.SHIFTS)
 
 
@@ -1139,6 +1139,22 @@ def test_evaluate_bad_input(tiny_run, tmp_path, capsys):
     with pytest.raises(SystemExit):
         evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--shift", "fog"])
     assert "standard, camera" in capsys.readouterr().err
+
+
+def test_augmentation_moves_the_principal_point_with_the_crop(demo, tmp_path):
+    files = sim.collect(2, seed=123, out_dir=str(tmp_path), verbose=False)
+    demos = train.Demos(files, 8, (2, 4, 6, 8), 16)
+    idx = np.arange(6)
+    plain = demos.policy_batch(idx, np.random.default_rng(0), 0)
+    aug = demos.policy_batch(idx, np.random.default_rng(0), 4, keep=2)
+    assert torch.equal(aug["rgb"][:2], plain["rgb"][:2]) and torch.equal(aug["K"][:2], plain["K"][:2])
+    shift = (plain["K"] - aug["K"])[2:, :, :2, 2]                         # (4, V, 2) content offset dx, dy
+    assert shift.abs().max() <= 4 and shift.abs().sum() > 0
+    for b in range(2, 6):                                                # the crop is that camera's image
+        for v in range(2):
+            dx, dy = (int(x) for x in shift[b - 2, v])
+            inner = aug["rgb"][b, v, :, 4:-4, 4:-4]
+            np.testing.assert_array_equal(inner, plain["rgb"][b, v, :, 4 + dy:60 + dy, 4 + dx:60 + dx])
 
 
 def test_wilson_interval():

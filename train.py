@@ -8,7 +8,6 @@
 
     python train.py --variant pi05 --steps 3000 --out runs/pi05
     python train.py --tiny                       # a few seconds: the smoke setting the tests use
-    torchrun --nproc_per_node=2 train.py         # DistributedDataParallel, one process per core or GPU
 """
 import argparse
 import math
@@ -79,16 +78,23 @@ class Demos:
         std = lambda x: np.maximum(x.std(0), 1e-3)                       # noqa: E731
         return [torch.tensor(v, dtype=torch.float32) for v in (s.mean(0), std(s), a.mean(0), std(a))]
 
-    def policy_batch(self, idx, rng, pad):
+    def policy_batch(self, idx, rng, pad, keep=0):
+        """Policy inputs for steps idx; all but the first `keep` samples (those whose worlds are rendered against
+        pixel-aligned targets) get the random-shift augmentation, with K shifted to match (the crop is a camera
+        whose principal point moved), so the calibrated world-token embeddings stay true."""
         A = self.arrays
         steps = np.minimum(idx[:, None] + np.arange(self.chunk), self.last[idx][:, None])  # past the end: the
         rgb = torch.from_numpy(A["rgb"][idx]).permute(0, 1, 4, 2, 3).float() / 255  # resting frame's hold
-        return {"rgb": random_shift(rgb, pad, rng) if pad else rgb, "state": torch.from_numpy(A["state"][idx]),
-                "instruction": [self.instructions[i] for i in idx], "K": torch.from_numpy(A["K"][idx]),
-                "viewmat": torch.from_numpy(A["viewmat"][idx]), "actions": torch.from_numpy(A["action"][steps])}
+        K = torch.from_numpy(A["K"][idx]).clone()                        # (B, V, 3, 3)
+        if pad:
+            rgb[keep:], offset = random_shift(rgb[keep:], pad, rng)      # offset (B-keep, V, 2) pixels
+            K[keep:, :, :2, 2] -= offset
+        return {"rgb": rgb, "state": torch.from_numpy(A["state"][idx]), "instruction": [self.instructions[i] for i in idx],
+                "K": K, "viewmat": torch.from_numpy(A["viewmat"][idx]), "actions": torch.from_numpy(A["action"][steps])}
 
     def images(self, idx, size):
-        """Targets at render size: rgb (M,V,3,S,S), depth, valid (M,V,1,S,S), K scaled to S, viewmat."""
+        """Targets at render size, flattened to M*V images: rgb (M*V,3,S,S), depth and valid (M*V,1,S,S), K
+        scaled to S (M*V,3,3), viewmat (M*V,4,4)."""
         A, H = self.arrays, self.arrays["rgb"].shape[2]
         f = H // size
         pool = lambda x: x.reshape(*x.shape[:-2], size, f, size, f)    # noqa: E731
@@ -118,7 +124,7 @@ class Demos:
         per_gauss = lambda x: torch.from_numpy(x.reshape(len(idx), len(slot), -1, *x.shape[4:]))  # noqa: E731
         targets["fut"] = {**self.images(th.ravel(), cfg.render_size), "index": torch.arange(len(idx)),
                           "slot": torch.from_numpy(slot), "horizon_valid": torch.from_numpy(ok),
-                          "flow": per_gauss(flow), "flow_valid": per_gauss(src(A["valid"])),
+                          "flow": per_gauss(flow), "flow_valid": per_gauss(src(A["valid"]) & (src(A["seg"]) >= 0)),
                           "static": per_gauss(static)}
         return targets
 
@@ -126,7 +132,8 @@ class Demos:
 def train_step(policy, opt, demos, cfg, weights, rng, device):
     """One optimiser step on a random batch; the head decodes and renders only the first render_batch samples."""
     idx = rng.integers(0, demos.n, cfg.batch_size)
-    batch = to_device(demos.policy_batch(idx, rng, cfg.shift_pad), device)
+    keep = cfg.render_batch if policy.cfg.has_head else 0
+    batch = to_device(demos.policy_batch(idx, rng, cfg.shift_pad, keep), device)
     targets, world_index = {}, None
     if policy.cfg.has_head:
         targets = to_device(demos.world_targets(idx[:cfg.render_batch], rng, cfg, policy.cfg.has_future), device)
@@ -165,12 +172,14 @@ def bench(cfg, variants, steps=8):
 
 
 def random_shift(rgb, pad, rng):
-    """DrQ-style augmentation: replicate-pad each image by `pad` pixels and crop back at a random offset."""
+    """DrQ-style augmentation: replicate-pad each image by `pad` pixels and crop back at a random offset.
+    Returns the images and the offset (B,V,2) by which scene content moved in x and y (pixels)."""
     B, V, C, H, W = rgb.shape
     padded = F.pad(rgb.flatten(0, 1), (pad,) * 4, mode="replicate")     # (B*V, C, H+2p, W+2p)
     dx, dy = rng.integers(0, 2 * pad + 1, (2, B * V))
     crops = [padded[i, :, y:y + H, x:x + W] for i, (x, y) in enumerate(zip(dx, dy))]
-    return torch.stack(crops).reshape(B, V, C, H, W)
+    offset = torch.from_numpy(np.stack([dx, dy], -1) - pad).float().reshape(B, V, 2)
+    return torch.stack(crops).reshape(B, V, C, H, W), offset
 
 
 def to_device(obj, device):
@@ -233,14 +242,17 @@ def loss_weights(args):
 
 
 def train(cfg, weights, resume=False, model_overrides=None):
-    """Train one policy; returns the path of its checkpoint."""
+    """Train one policy; returns the path of its checkpoint. resume: continue <out>/ckpt.pt as it was
+    configured (its settings and loss weights; only steps and device come from cfg)."""
+    ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
+    prior = load_checkpoint(ckpt_path) if resume else None
+    if prior is not None:
+        cfg = TrainConfig(**{**prior["train_config"], "steps": cfg.steps, "device": cfg.device})
+        weights = losses.LossWeights(**prior["loss_weights"])
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    out = cfg.out or os.path.join("runs", cfg.variant)
-    ckpt_path = os.path.join(out, "ckpt.pt")
     files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=cfg.data_dir)
-    prior = load_checkpoint(ckpt_path) if resume else None
     if prior is not None:
         mcfg = model.ModelConfig(**prior["model_config"])
     else:
@@ -249,6 +261,7 @@ def train(cfg, weights, resume=False, model_overrides=None):
     demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
     policy = model.Policy(mcfg)
     policy.set_normalization(*demos.stats())
+    policy.to(device).train()                                            # before the optimiser holds its state
     ema = model.Policy(mcfg)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = 0
@@ -258,9 +271,10 @@ def train(cfg, weights, resume=False, model_overrides=None):
         step = prior["step"]
         rng.bit_generator.state = prior["rng"]["numpy"]                  # the same batches as an unbroken run
         torch.set_rng_state(prior["rng"]["torch"])
+        if device.type == "cuda" and prior["rng"]["cuda"] is not None:
+            torch.cuda.set_rng_state_all(prior["rng"]["cuda"])
         print(f"resumed {ckpt_path} at step {step}")
     ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())
-    policy.to(device).train()
     ema.to(device).eval().requires_grad_(False)
 
     saved = {"step": prior["step"] if prior is not None else None}
@@ -269,7 +283,8 @@ def train(cfg, weights, resume=False, model_overrides=None):
         saved["step"] = step
         save_checkpoint(ckpt_path, model_config=asdict(mcfg), train_config=asdict(cfg), loss_weights=asdict(weights),
                         model=policy.state_dict(), ema=ema.state_dict(), optimizer=opt.state_dict(), step=step,
-                        rng={"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()})
+                        rng={"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
+                             "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None})
 
     print(f"training {cfg.variant} on {device}: {demos.n} samples from {len(files)} demos, "
           f"{sum(policy.param_counts().values()) / 1e6:.2f}M parameters, {cfg.steps} steps")
@@ -319,7 +334,7 @@ def world_figure(ckpt, path, t_frac=0.4):
                ("current recon.", cur[0], cur[1], cur[2] > 0.5)]
     if policy.cfg.has_future:
         slot = int(np.flatnonzero(targets["fut"]["horizon_valid"][0].numpy())[-1])  # the longest valid horizon
-        fut = {k: v[:, slot] for k, v in world["future"].items()}
+        fut = {k: v[:, slot] for k, v in world["future"].items() if v is not None}
         tf = {k: targets["fut"][k].reshape(len(policy.cfg.horizons), -1, *targets["fut"][k].shape[1:])[slot]
               for k in ("rgb", "depth", "valid", "K", "viewmat")}
         with torch.no_grad():
