@@ -1107,8 +1107,8 @@ def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypat
     overrides = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}
     real, calls = train.Demos.policy_batch, []
 
-    def poisoned(self, idx, rng, pad):
-        batch = real(self, idx, rng, pad)
+    def poisoned(self, idx, rng, pad, keep=0):
+        batch = real(self, idx, rng, pad, keep)
         calls.append(1)
         if len(calls) == 3:
             batch["actions"] = batch["actions"] * float("nan")
