@@ -287,7 +287,7 @@ def train(cfg, weights, resume=False, model_overrides=None):
                              "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None})
 
     print(f"training {cfg.variant} on {device}: {demos.n} samples from {len(files)} demos, "
-          f"{sum(policy.param_counts().values()) / 1e6:.2f}M parameters, {cfg.steps} steps")
+          f"{policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
     t_log, t_start, start_step = time.time(), time.time(), step
     while step < cfg.steps:
         t0 = time.time()
