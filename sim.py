@@ -403,7 +403,7 @@ class PickPlaceEnv:
         plate = d.xpos[self.body[self.target_plate]].copy()
         grip, self.phase_steps = -1.0, self.phase_steps + 1
         near = lambda goal, tol=0.006: np.linalg.norm(goal - tcp) < tol  # noqa: E731
-        grasped = gap < 2 * OBJ_HALF + 0.004 and np.linalg.norm(obj - tcp - [0, 0, 0.0]) < 0.03
+        grasped = gap < 2 * OBJ_HALF + 0.004 and np.linalg.norm(obj - tcp) < 0.03
         if self.phase in ("lift", "carry", "lower") and not grasped and self.phase_steps > 3:
             self.phase = "reach"                                         # dropped it: start over
         if self.phase == "reach":
