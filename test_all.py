@@ -1090,7 +1090,7 @@ def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
 def test_resume_continues_exactly(tiny_run, tmp_path):
     data, _ = tiny_run
     cfg = train.tiny(train.TrainConfig(data_dir=data, out=str(tmp_path / "a")))
-    overrides = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}
+    overrides = train.TINY_MODEL
     full = train.train(cfg, losses.LossWeights(), model_overrides=overrides)
     cut = train.TrainConfig(**{**cfg.__dict__, "out": str(tmp_path / "b"), "steps": 2})
     train.train(cut, losses.LossWeights(), model_overrides=overrides)  # "interrupted" after step 2
@@ -1104,7 +1104,7 @@ def test_resume_continues_exactly(tiny_run, tmp_path):
 def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypatch):
     data, _ = tiny_run
     cfg = train.tiny(train.TrainConfig(data_dir=data, out=str(tmp_path)))
-    overrides = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}
+    overrides = train.TINY_MODEL
     real, calls = train.Demos.policy_batch, []
 
     def poisoned(self, idx, rng, pad, keep=0):

@@ -24,6 +24,7 @@ import model
 import sim
 
 CKPT_FORMAT = "gaussiandream-pp-teaching/1"
+TINY_MODEL = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # the --tiny smoke setting's model
 
 
 @dataclass
@@ -390,7 +391,7 @@ def main(argv=None):
     overrides = None
     if args.tiny:
         cfg = tiny(cfg)
-        overrides = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}
+        overrides = TINY_MODEL
     ckpt_path = train(cfg, loss_weights(args), resume=args.resume, model_overrides=overrides)
     import evaluate
     evaluate.after_training(ckpt_path, cfg.eval_episodes)
