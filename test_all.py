@@ -1091,10 +1091,10 @@ def test_resume_continues_exactly(tiny_run, tmp_path):
     data, _ = tiny_run
     cfg = train.tiny(train.TrainConfig(data_dir=data, out=str(tmp_path / "a")))
     overrides = train.TINY_MODEL
-    full = train.train(cfg, losses.LossWeights(), model_overrides=overrides)
+    full, _ = train.train(cfg, losses.LossWeights(), model_overrides=overrides)
     cut = train.TrainConfig(**{**cfg.__dict__, "out": str(tmp_path / "b"), "steps": 2})
     train.train(cut, losses.LossWeights(), model_overrides=overrides)  # "interrupted" after step 2
-    resumed = train.train(train.TrainConfig(**{**cut.__dict__, "steps": 4}), losses.LossWeights(), resume=True)
+    resumed, _ = train.train(train.TrainConfig(**{**cut.__dict__, "steps": 4}), losses.LossWeights(), resume=True)
     a, b = train.load_checkpoint(full), train.load_checkpoint(resumed)
     assert a["step"] == b["step"] == 4
     for k in a["model"]:
@@ -1118,6 +1118,36 @@ def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypat
     with pytest.raises(SystemExit, match=r"step 3: non-finite.*step 2"):
         train.train(cfg, losses.LossWeights(), model_overrides=overrides)
     assert train.load_checkpoint(os.path.join(str(tmp_path), "ckpt.pt"))["step"] == 2
+
+
+def _ddp_rank(rank, world, port, cfg, out):
+    """One torchrun-style process: the environment torchrun would set, then the unchanged train()."""
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    _, policy = train.train(cfg, losses.LossWeights(), model_overrides=train.TINY_MODEL)
+    torch.save(policy.state_dict(), os.path.join(out, f"rank{rank}.pt"))
+
+
+def test_ddp_two_processes_end_with_identical_weights(tiny_run, tmp_path):
+    import socket
+    import torch.multiprocessing as mp
+    data, _ = tiny_run
+    tiny = train.tiny(train.TrainConfig(data_dir=data, out=str(tmp_path / "ddp")))
+    cfg = train.TrainConfig(**{**dataclasses.asdict(tiny), "steps": 3})
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.spawn(_ddp_rank, args=(2, port, cfg, str(tmp_path)), nprocs=2, join=True)
+    a, b = (torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1))
+    ckpt = train.load_checkpoint(os.path.join(cfg.out, "ckpt.pt"))
+    torch.manual_seed(cfg.seed)                                           # train()'s initialisation on rank 0
+    start = model.Policy(model.ModelConfig(**ckpt["model_config"])).state_dict()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k                                 # gradients were averaged every step
+        assert torch.equal(a[k], ckpt["model"][k]), k                     # rank 0 checkpointed those weights
+    assert ckpt["step"] == 3 and not torch.equal(a["expert.out.weight"], start["expert.out.weight"])  # trained
+    assert sorted(os.listdir(cfg.out)) == ["ckpt.pt"]                     # one writer
 
 
 def test_evaluate_bad_input(tiny_run, tmp_path, capsys):

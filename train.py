@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 
 import losses
@@ -130,14 +131,17 @@ class Demos:
         return targets
 
 
-def train_step(policy, opt, demos, cfg, weights, rng, device):
-    """One optimiser step on a random batch; the head decodes and renders only the first render_batch samples."""
-    idx = rng.integers(0, demos.n, cfg.batch_size)
-    keep = cfg.render_batch if policy.cfg.has_head else 0
+def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_size=None):
+    """One optimiser step on a random batch drawn from `shard` (demo step indices, default all); the head decodes
+    and renders only the first render_batch samples. `policy` may be wrapped in DistributedDataParallel."""
+    core = getattr(policy, "module", policy)                             # the Policy inside a DDP wrapper
+    shard = np.arange(demos.n) if shard is None else shard
+    idx = shard[rng.integers(0, len(shard), batch_size or cfg.batch_size)]
+    keep = cfg.render_batch if core.cfg.has_head else 0
     batch = to_device(demos.policy_batch(idx, rng, cfg.shift_pad, keep), device)
     targets, world_index = {}, None
-    if policy.cfg.has_head:
-        targets = to_device(demos.world_targets(idx[:cfg.render_batch], rng, cfg, policy.cfg.has_future), device)
+    if core.cfg.has_head:
+        targets = to_device(demos.world_targets(idx[:cfg.render_batch], rng, cfg, core.cfg.has_future), device)
         world_index = torch.arange(cfg.render_batch, device=device)
     loss, terms, _ = losses.total_loss(policy(batch, world_index=world_index), targets, weights)
     opt.zero_grad(set_to_none=True)
@@ -176,6 +180,8 @@ def random_shift(rgb, pad, rng):
     """DrQ-style augmentation: replicate-pad each image by `pad` pixels and crop back at a random offset.
     Returns the images and the offset (B,V,2) by which scene content moved in x and y (pixels)."""
     B, V, C, H, W = rgb.shape
+    if B == 0:                                                           # every sample is rendered: none to shift
+        return rgb, torch.zeros(0, V, 2)
     padded = F.pad(rgb.flatten(0, 1), (pad,) * 4, mode="replicate")     # (B*V, C, H+2p, W+2p)
     dx, dy = rng.integers(0, 2 * pad + 1, (2, B * V))
     crops = [padded[i, :, y:y + H, x:x + W] for i, (x, y) in enumerate(zip(dx, dy))]
@@ -242,24 +248,50 @@ def loss_weights(args):
     return w
 
 
+def distributed(device):
+    """Under torchrun (RANK, WORLD_SIZE, LOCAL_RANK in the environment) join the process group, as nanoGPT does:
+    gloo on CPU, nccl on CUDA, one GPU per local rank. Returns (rank, world size, device)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, device
+    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    if device.type == "cuda":
+        device = torch.device("cuda", local)
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=rank, world_size=world)
+    return rank, world, device
+
+
 def train(cfg, weights, resume=False, model_overrides=None):
-    """Train one policy; returns the path of its checkpoint. resume: continue <out>/ckpt.pt as it was
-    configured (its settings and loss weights; only steps and device come from cfg)."""
+    """Train one policy; returns (checkpoint path, trained policy). resume: continue <out>/ckpt.pt as it was
+    configured (its settings and loss weights; only steps and device come from cfg). Under torchrun every rank
+    trains on its own shard with batch_size / world_size samples; only rank 0 logs and checkpoints."""
     ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
     prior = load_checkpoint(ckpt_path) if resume else None
     if prior is not None:
         cfg = TrainConfig(**{**prior["train_config"], "steps": cfg.steps, "device": cfg.device})
         weights = losses.LossWeights(**prior["loss_weights"])
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=cfg.data_dir)
+    rank, world, device = distributed(torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")))
+    if cfg.batch_size % world:
+        raise ValueError(f"batch_size {cfg.batch_size} must be divisible by the {world} processes")
+    if cfg.render_batch > cfg.batch_size // world:
+        raise ValueError(f"render_batch {cfg.render_batch} exceeds the per-process batch {cfg.batch_size // world}")
+    torch.manual_seed(cfg.seed + 100_003 * rank)                         # ranks draw different flow noise
+    rng = np.random.default_rng(cfg.seed)                                # same stream, disjoint shards
+    if rank == 0:                                                        # one writer for the demo cache
+        files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=cfg.data_dir)
+    if world > 1:
+        dist.barrier()
+    if rank > 0:
+        files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=cfg.data_dir, verbose=False)
     if prior is not None:
         mcfg = model.ModelConfig(**prior["model_config"])
     else:
         vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
         mcfg = model.ModelConfig(**{"variant": cfg.variant, "vocab": vocab, **(model_overrides or {})})
     demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
+    shard = np.arange(rank, demos.n, world)                              # this rank's demo steps
     policy = model.Policy(mcfg)
     policy.set_normalization(*demos.stats())
     policy.to(device).train()                                            # before the optimiser holds its state
@@ -270,13 +302,18 @@ def train(cfg, weights, resume=False, model_overrides=None):
         policy.load_state_dict(prior["model"])
         opt.load_state_dict(prior["optimizer"])
         step = prior["step"]
-        rng.bit_generator.state = prior["rng"]["numpy"]                  # the same batches as an unbroken run
-        torch.set_rng_state(prior["rng"]["torch"])
-        if device.type == "cuda" and prior["rng"]["cuda"] is not None:
-            torch.cuda.set_rng_state_all(prior["rng"]["cuda"])
+        if world == 1:                                                   # the same batches as an unbroken run
+            rng.bit_generator.state = prior["rng"]["numpy"]
+            torch.set_rng_state(prior["rng"]["torch"])
+            if device.type == "cuda" and prior["rng"]["cuda"] is not None:
+                torch.cuda.set_rng_state_all(prior["rng"]["cuda"])
         print(f"resumed {ckpt_path} at step {step}")
     ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())
     ema.to(device).eval().requires_grad_(False)
+    net = policy                                                         # what train_step calls
+    if world > 1:  # DDP broadcasts rank 0's weights, then averages gradients every step
+        unused = not all(asdict(weights).values())                       # a switched-off term can starve the head
+        net = torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=unused)
 
     saved = {"step": prior["step"] if prior is not None else None}
 
@@ -287,15 +324,16 @@ def train(cfg, weights, resume=False, model_overrides=None):
                         rng={"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
                              "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None})
 
-    print(f"training {cfg.variant} on {device}: {demos.n} samples from {len(files)} demos, "
-          f"{policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
+    log = print if rank == 0 else (lambda *a, **k: None)
+    log(f"training {cfg.variant} on {device} x {world}: {demos.n} samples from {len(files)} demos, "
+        f"{policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
     t_log, t_start, start_step = time.time(), time.time(), step
     while step < cfg.steps:
         t0 = time.time()
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
         try:
-            loss, terms = train_step(policy, opt, demos, cfg, weights, rng, device)
+            loss, terms = train_step(net, opt, demos, cfg, weights, rng, device, shard, cfg.batch_size // world)
         except FloatingPointError as e:
             last = f"{ckpt_path} (step {saved['step']})" if saved["step"] is not None else "none yet"
             raise SystemExit(f"training stopped at step {step + 1}: {e}. Last good checkpoint: {last}") from e
@@ -303,15 +341,18 @@ def train(cfg, weights, resume=False, model_overrides=None):
             for e, p in zip(ema.state_dict().values(), policy.state_dict().values()):
                 e.copy_(e * cfg.ema + p * (1 - cfg.ema) if e.is_floating_point() else p)
         step += 1
-        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+        if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps):
             checkpoint()
         if time.time() - t_log >= cfg.log_every or step == cfg.steps:
             ms = (time.time() - t0) * 1e3
             eta = (time.time() - t_start) / (step - start_step) * (cfg.steps - step)
-            print(f"step {step:5d} | loss {loss.item():.4f} | " + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
+            log(f"step {step:5d} | loss {loss.item():.4f} | " + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
                   + f" | {ms:.0f} ms/step | eta {eta / 60:.1f} min", flush=True)
             t_log = time.time()
-    return ckpt_path
+    if world > 1:
+        dist.barrier()                                                   # rank 0's checkpoint is complete
+        dist.destroy_process_group()
+    return ckpt_path, policy
 
 
 def world_figure(ckpt, path, t_frac=0.4):
@@ -392,9 +433,10 @@ def main(argv=None):
     if args.tiny:
         cfg = tiny(cfg)
         overrides = TINY_MODEL
-    ckpt_path = train(cfg, loss_weights(args), resume=args.resume, model_overrides=overrides)
-    import evaluate
-    evaluate.after_training(ckpt_path, cfg.eval_episodes)
+    ckpt_path, _ = train(cfg, loss_weights(args), resume=args.resume, model_overrides=overrides)
+    if int(os.environ.get("RANK", "0")) == 0:
+        import evaluate
+        evaluate.after_training(ckpt_path, cfg.eval_episodes)
 
 
 if __name__ == "__main__":
