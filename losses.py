@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from torch.profiler import record_function
 
 import splat
 
@@ -68,9 +69,10 @@ def rgb_loss(pred, target, w):
 
 def render(gauss, K, viewmat, size):
     """Render M images of Gaussians gauss[k] (M,N,...) with cameras K (M,3,3), viewmat (M,4,4) (eq:current_render)."""
-    colors = splat.sh_to_color(gauss["sh"], gauss["means"], splat.camera_centers(viewmat))  # (M, N, 3)
-    return splat.rasterize(gauss["means"], gauss["quats"], gauss["scales"], gauss["opacities"], colors, viewmat,
-                           K, size, size)
+    with record_function("rasterizer"):
+        colors = splat.sh_to_color(gauss["sh"], gauss["means"], splat.camera_centers(viewmat))  # (M, N, 3)
+        return splat.rasterize(gauss["means"], gauss["quats"], gauss["scales"], gauss["opacities"], colors,
+                               viewmat, K, size, size)
 
 
 def render_terms(gauss, tgt, w, prefix, alpha_term=True):

@@ -21,6 +21,7 @@ from typing import NamedTuple
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.profiler import record_function  # labels for train.py --profile; no cost when not profiling
 
 VARIANTS = ("pi05", "tokens", "current", "uncoupled", "coupled", "full")
 PAD, UNK = "<pad>", "<unk>"
@@ -119,6 +120,14 @@ def sinusoid(x, dim, min_period, max_period):
     return torch.cat([angle.sin(), angle.cos()], -1)
 
 
+def grid_sincos(g, dim):
+    """(g*g, dim) fixed 2D sine-cosine position embedding of a g x g grid (ViT/MAE): half the channels encode
+    the row, half the column. Fixed, so that "where" is readable from the first step of training."""
+    pos = torch.arange(g, dtype=torch.float32) / g
+    row, col = (sinusoid(x, dim // 2, 1 / g, 2.0) for x in torch.meshgrid(pos, pos, indexing="ij"))
+    return torch.cat([row, col], -1).flatten(0, 1)
+
+
 def camera_rays(K, viewmat, h, w, image_size):
     """World-frame rays of an h x w grid of cells over each view's image: cell (r, c) looks through the centre of
     image pixel (r * s + s // 2, c * s + s // 2), s = image_size / h, so that pixel's exact depth and 3D flow
@@ -178,9 +187,12 @@ class Backbone(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         d, c, g = cfg.d_model, cfg.stem_channels, cfg.image_size // 2 ** cfg.stem_layers
-        convs = [m for i in range(cfg.stem_layers) for m in (nn.Conv2d(3 if i == 0 else c, c, 3, 2, 1), nn.GELU())]
-        self.stem = nn.Sequential(*convs, nn.Conv2d(c, d, 1))  # shared by all views
-        self.img_pos = nn.Parameter(torch.randn(g * g, d) * cfg.init_std)  # 2D grid position embedding
+        convs = [m for i in range(cfg.stem_layers) for m in (nn.Conv2d(5 if i == 0 else c, c, 3, 2, 1), nn.GELU())]
+        self.stem = nn.Sequential(*convs, nn.Conv2d(c, d, 1))  # shared by all views; input RGB + (x, y) planes
+        ramp = torch.linspace(-1, 1, cfg.image_size)
+        self.register_buffer("coords", torch.stack(torch.meshgrid(ramp, ramp, indexing="xy")), False)  # (2, H, W)
+        self.stem_norm = nn.RMSNorm(d)  # content and position enter on the same scale
+        self.register_buffer("img_pos", grid_sincos(g, d), False)  # (g*g, d) fixed 2D position embedding
         self.view_emb = nn.Parameter(torch.randn(cfg.n_views, d) * cfg.init_std)
         self.text_emb = nn.Embedding(len(cfg.vocab), d)
         self.text_pos = nn.Parameter(torch.randn(cfg.max_text_len, d) * cfg.init_std)
@@ -189,8 +201,9 @@ class Backbone(nn.Module):
 
     def forward(self, rgb, ids, text_mask, world=None):
         B, V = rgb.shape[:2]
-        feat = self.stem(rgb.flatten(0, 1) * 2 - 1).unflatten(0, (B, V))  # (B, V, d, g, g), [0,1] -> [-1,1]
-        img = feat.flatten(3).transpose(2, 3) + self.img_pos + self.view_emb[:V, None]  # (B, V, g*g, d)
+        pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
+        feat = self.stem(pix).unflatten(0, (B, V))  # (B, V, d, g, g)
+        img = self.stem_norm(feat.flatten(3).transpose(2, 3)) + self.img_pos + self.view_emb[:V, None]  # (B,V,g*g,d)
         x = [img.flatten(1, 2), self.text_emb(ids) + self.text_pos]  # (B, V*g*g, d), (B, L, d)
         mask = [torch.ones(B, x[0].shape[1], dtype=torch.bool, device=rgb.device), text_mask]
         if world is not None:
@@ -375,6 +388,9 @@ class Policy(nn.Module):
             zero.append(self.head.delta[-1])  # the future residual starts at zero motion
         for m in zero:
             nn.init.zeros_(m.weight), nn.init.zeros_(m.bias)
+        for b in self.expert.layers:  # gates open at init: from scratch there is no pretrained expert to protect
+            w = b.mod.bias.shape[0] // 6
+            nn.init.ones_(b.mod.bias[2 * w:3 * w]), nn.init.ones_(b.mod.bias[5 * w:])  # g1, g2
         if self.world is not None:  # fan-in init, so that the calibrated ray embedding is felt from the first step
             self.world.ray_mlp[0].reset_parameters(), self.world.ray_mlp[2].reset_parameters()
 
@@ -411,7 +427,8 @@ class Policy(nn.Module):
     def forward(self, batch, noise=None, time=None, world_index=None):
         """Training forward: flow-matching velocity and target, and (with a head) the decoded worlds of the
         samples world_index (default all; decoding only the samples that will be rendered saves the head's cost)."""
-        prefix = self.encode(batch)
+        with record_function("backbone"):
+            prefix = self.encode(batch)
         actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H_a, A)
         noise = torch.randn_like(actions) if noise is None else noise  # (B, H_a, A)
         if time is None:
@@ -420,11 +437,14 @@ class Policy(nn.Module):
             time = time * (1 - self.cfg.time_eps) + self.cfg.time_eps
         t = time[:, None, None]  # (B, 1, 1)
         x_t = t * noise + (1 - t) * actions  # (B, H_a, A), t = 1 is pure noise
-        v = self.velocity(prefix, x_t, time)  # (B, H_a, A)
+        with record_function("expert"):
+            v = self.velocity(prefix, x_t, time)  # (B, H_a, A)
         world = None
         if self.head is not None:
             i = slice(None) if world_index is None else world_index
-            world = self.head(prefix.h_s[i], prefix.h_p[i], prefix.img_feat[i], batch["K"][i], batch["viewmat"][i])
+            with record_function("head"):
+                world = self.head(prefix.h_s[i], prefix.h_p[i], prefix.img_feat[i], batch["K"][i],
+                                  batch["viewmat"][i])
         return {"v": v, "u": noise - actions, "world": world}
 
     @torch.no_grad()

@@ -1,8 +1,8 @@
 """The world the policy lives in: a MuJoCo tabletop pick-and-place scene.
 
 A floating parallel-jaw gripper, two graspable objects (a red cube, a blue cylinder) and two target plates
-(pink, green). The instruction names one object and one plate; the other two are semantic distractors, as in
-the paper's Eggplant-to-Pink-Plate task. The scene is built from MJCF primitives only.
+(pink, green). One task, as the paper's Eggplant-to-Pink-Plate: the red cube onto the pink plate; the blue
+cylinder and the green plate are semantic distractors. The scene is built from MJCF primitives only.
 
 What lives here:
   PickPlaceEnv  gymnasium-style env (reset/step) with RGB-D from two cameras, a scripted expert and the seven
@@ -42,6 +42,10 @@ OBJECTS = {"red cube": ("box", "0.02 0.02 0.02", "0.85 0.1 0.1 1"),
 PLATES = {"pink plate": "0.95 0.45 0.7 1", "green plate": "0.2 0.75 0.3 1"}
 DISTRACTORS = [("sphere", "0.02", "0.9 0.8 0.1 1"), ("box", "0.015 0.03 0.02", "0.6 0.3 0.8 1"),
                ("cylinder", "0.025 0.015", "0.95 0.55 0.1 1")]
+# Teaching scale: one task. Grounding which object and plate the instruction names was what a from-scratch
+# policy could not learn in a 30-minute CPU run (a 4-task version: policies went for either object alike).
+TASK = ("red cube", "pink plate")
+DEMO_FORMAT = "pickplace-demo/2"  # stored in every demo file; a cache of another format is collected again
 PLATE_RADIUS, PLATE_HALF_H, OBJ_HALF = 0.05, 0.004, 0.02
 # Train-time layout region (x range, y range) in metres; layout shifts place things outside it.
 OBJ_REGION = ((-0.14, 0.14), (-0.16, -0.04))
@@ -260,7 +264,7 @@ class PickPlaceEnv:
         m.light_dir[:], m.light_diffuse[:], m.geom_rgba[:] = (self.defaults[k] for k in
                                                               ("light_dir", "light_diffuse", "geom_rgba"))
         m.geom_matid[self.geom["table"]] = self.mat["plain"]
-        self.target_obj, self.target_plate = rng.choice(list(OBJECTS)), rng.choice(list(PLATES))
+        self.target_obj, self.target_plate = TASK
 
         cam = dict(AGENTVIEW)
         if self.shift == "camera":
@@ -464,7 +468,7 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
     env, files, failed, t0 = PickPlaceEnv("standard", image_size=image_size), [], 0, time.time()
     for ep in range(n_episodes):
         path = os.path.join(out_dir, f"ep_{seed + ep:06d}.npz")
-        if os.path.exists(path):
+        if os.path.exists(path) and _demo_format(path) == DEMO_FORMAT:
             files.append(path)
             continue
         obs, _ = env.reset(seed=seed + ep)
@@ -484,7 +488,7 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
         steps.append({**obs, "action": np.array([0, 0, 0, -1], np.float32)})  # resting frame: hold, open
         arrays = {k: np.stack([s[k] for s in steps]) for k in steps[0] if k != "instruction"}
         tmp = path + ".tmp.npz"
-        np.savez(tmp, instruction=obs["instruction"], **arrays)
+        np.savez(tmp, instruction=obs["instruction"], format=DEMO_FORMAT, **arrays)
         os.replace(tmp, path)                                            # an interrupted run leaves no half file
         files.append(path)
         if verbose and ((ep + 1) % 20 == 0 or ep + 1 == n_episodes):
@@ -538,9 +542,18 @@ def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, static_tol=1e-3
     return flow, static
 
 
+def _demo_format(path):
+    try:
+        with np.load(path) as f:
+            return str(f["format"]) if "format" in f.files else None
+    except (OSError, ValueError):                                        # truncated or not an npz: collect again
+        return None
+
+
 def load_demos(files):
     """Episodes as a list of dicts of arrays (see collect), loaded into memory."""
-    return [{k: (str(v) if k == "instruction" else v) for k, v in np.load(f).items()} for f in files]
+    return [{k: (str(v) if k == "instruction" else v) for k, v in np.load(f).items() if k != "format"}
+            for f in files]
 
 
 def _bench(image_size, n_steps=300):

@@ -112,11 +112,6 @@ def test_scene_flow_targets(demo):
     speed = np.linalg.norm(ep["poses"][h:, cube, :3] - ep["poses"][:-h, cube, :3], axis=-1)
     t = int(np.argmax(speed))                                            # the cube moves most from t to t+h
     on = (ep["seg"][t] == cube) & ep["valid"][t]                         # (V, H, W)
-    if speed[t] < 0.01 or on.sum() < 10:                                 # this episode moved the cylinder
-        cube = env.model.body("blue cylinder").id
-        speed = np.linalg.norm(ep["poses"][h:, cube, :3] - ep["poses"][:-h, cube, :3], axis=-1)
-        t = int(np.argmax(speed))
-        on = (ep["seg"][t] == cube) & ep["valid"][t]
     assert speed[t] > 0.01 and on.sum() > 10 and t + h < T
     flow, static = sim.scene_flow(ep["depth"][t], ep["K"][t], ep["viewmat"][t], ep["seg"][t], ep["valid"][t],
                                   ep["poses"][t][None], ep["poses"][t + h][None])
@@ -136,8 +131,18 @@ def test_demo_cache_layout(demo):
     T = len(ep["state"])
     assert ep["rgb"].shape == (T, 2, 64, 64, 3) and ep["seg"].shape == (T, 2, 64, 64)
     assert ep["action"].shape == (T, 4) and ep["poses"].shape[::2] == (T, 7)
-    assert ep["instruction"].startswith("put the ")
+    assert ep["instruction"] == "put the red cube on the pink plate"
     assert np.all(np.abs(ep["action"][:, :3]) <= sim.MAX_DELTA + 1e-6)
+
+
+def test_demo_cache_of_another_format_is_collected_again(tmp_path):
+    path = sim.collect(1, seed=7, out_dir=str(tmp_path), verbose=False)[0]
+    fresh = dict(np.load(path))
+    np.savez(path, **{k: v for k, v in fresh.items() if k != "format"})  # a cache from before DEMO_FORMAT
+    assert "format" not in np.load(path).files
+    sim.collect(1, seed=7, out_dir=str(tmp_path), verbose=False)
+    assert str(np.load(path)["format"]) == sim.DEMO_FORMAT               # collected again, same episode
+    np.testing.assert_array_equal(np.load(path)["action"], fresh["action"])
 
 
 @pytest.mark.parametrize("shift", sim.SHIFTS)

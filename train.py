@@ -19,6 +19,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
+from torch.profiler import ProfilerActivity, profile, record_function
 
 import losses
 import model
@@ -138,16 +139,21 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
     shard = np.arange(demos.n) if shard is None else shard
     idx = shard[rng.integers(0, len(shard), batch_size or cfg.batch_size)]
     keep = cfg.render_batch if core.cfg.has_head else 0
-    batch = to_device(demos.policy_batch(idx, rng, cfg.shift_pad, keep), device)
-    targets, world_index = {}, None
-    if core.cfg.has_head:
-        targets = to_device(demos.world_targets(idx[:cfg.render_batch], rng, cfg, core.cfg.has_future), device)
-        world_index = torch.arange(cfg.render_batch, device=device)
-    loss, terms, _ = losses.total_loss(policy(batch, world_index=world_index), targets, weights)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-    opt.step()
+    with record_function("data"):
+        batch = to_device(demos.policy_batch(idx, rng, cfg.shift_pad, keep), device)
+        targets, world_index = {}, None
+        if core.cfg.has_head:
+            targets = to_device(demos.world_targets(idx[:cfg.render_batch], rng, cfg, core.cfg.has_future), device)
+            world_index = torch.arange(cfg.render_batch, device=device)
+    out = policy(batch, world_index=world_index)
+    with record_function("losses"):
+        loss, terms, _ = losses.total_loss(out, targets, weights)
+    with record_function("backward"):
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+    with record_function("optimizer"):
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        opt.step()
     return loss.detach(), terms
 
 
@@ -174,6 +180,32 @@ def bench(cfg, variants, steps=8):
     print("|---|---|---|")
     for v in variants:
         print(f"| {v} | {np.median(times[v]) * 1e3:.0f} | {np.median(times[v]) / base:.2f} |")
+
+
+def profile_step(cfg, variant="full", steps=5):
+    """Where one training step's time goes: torch.profiler over `steps` steps (after 2 warm-up steps), summed
+    by the labels train_step, Policy.forward and losses.render put on each part."""
+    files = sim.collect(min(cfg.episodes, 40), seed=cfg.data_seed, out_dir=cfg.data_dir, verbose=False)
+    mcfg = model.ModelConfig(variant=variant, vocab=model.Tokenizer.build([str(np.load(f)["instruction"])
+                                                                          for f in files]))
+    demos, policy, rng = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size), model.Policy(mcfg), \
+        np.random.default_rng(0)
+    policy.set_normalization(*demos.stats())
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr)
+    run = lambda: train_step(policy, opt, demos, cfg, losses.LossWeights(), rng, torch.device("cpu"))  # noqa: E731
+    run(), run()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            run()
+        total = (time.perf_counter() - t0) / steps * 1e3
+    ms = {e.key: e.cpu_time_total / 1e3 / steps for e in prof.key_averages()}
+    parts = ["data", "backbone", "expert", "head", "rasterizer", "losses", "backward", "optimizer"]
+    print(f"| {variant} step, batch {cfg.batch_size} | ms | share of the {total:.0f} ms step |\n|---|---|---|")
+    for k in parts:  # rasterizer (forward) is inside losses; its backward is inside backward
+        print(f"| {k} | {ms.get(k, 0):.0f} | {ms.get(k, 0) / total:.0%} |")
+    back = sum(v for k, v in ms.items() if "_RenderTilesBackward" in k or "RenderTiles" in k and "Backward" in k)
+    print(f"| rasterizer backward (inside backward) | {back:.0f} | {back / total:.0%} |")
 
 
 def random_shift(rgb, pad, rng):
@@ -419,6 +451,7 @@ def parse_args(argv=None):
     p.add_argument("--resume", action="store_true", help="continue from <out>/ckpt.pt")
     p.add_argument("--tiny", action="store_true", help="seconds-long smoke run (tests)")
     p.add_argument("--bench", action="store_true", help="time a training step of every variant and stop")
+    p.add_argument("--profile", action="store_true", help="where one training step's time goes, and stop")
     return p.parse_args(argv)
 
 
@@ -426,8 +459,8 @@ def main(argv=None):
     args = parse_args(argv)
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)})
-    if args.bench:
-        bench(cfg, model.VARIANTS)
+    if args.bench or args.profile:
+        bench(cfg, model.VARIANTS) if args.bench else profile_step(cfg, args.variant)
         return
     overrides = None
     if args.tiny:
