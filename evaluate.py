@@ -11,6 +11,7 @@ horizon). Evaluation seeds start at 1_000_000, far from the training demos' seed
 """
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -73,7 +74,7 @@ def write_video(path, frames, success, fps=10):
     writer.release()
 
 
-def evaluate(policy, shifts, episodes, seed, level, exec_steps, out_dir, videos=3, progress=True):
+def evaluate(policy, shifts, episodes, seed, level, exec_steps, out_dir, videos=3, progress=True, meta=None):
     """Run `episodes` episodes per shift; returns the report dict (also written as JSON with videos)."""
     os.makedirs(out_dir, exist_ok=True)
     records = []
@@ -97,7 +98,7 @@ def evaluate(policy, shifts, episodes, seed, level, exec_steps, out_dir, videos=
         sel = [r["success"] for r in records if r["shift"] in (pooled if shift == "overall" else [shift])]
         lo, hi = wilson(sum(sel), len(sel))
         rates[shift] = {"success": float(np.mean(sel)), "ci95": [lo, hi], "episodes": len(sel)}
-    report = {"episodes": records, "rates": rates, "level": level, "exec_steps": exec_steps}
+    report = {**(meta or {}), "episodes": records, "rates": rates, "level": level, "exec_steps": exec_steps}
     tmp = os.path.join(out_dir, "report.json.tmp")
     with open(tmp, "w") as f:
         json.dump(report, f, indent=1)
@@ -113,20 +114,62 @@ def print_table(report):
               f"{r['episodes']} |")
 
 
-def chunk_latency(policy, obs, repeats=30):
-    """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm."""
-    device = next(policy.parameters()).device
+def compare(paths, chart=None):
+    """The main table from evaluation reports (JSON): success per condition for each variant, mean over its
+    seeds (reports), with a 95% Wilson interval over all pooled episodes, and the difference last minus first
+    variant. Writes a bar chart PNG (OpenCV) when `chart` is given. Returns the table as markdown."""
+    reports = [json.load(open(p)) for p in paths]
+    variants = list(dict.fromkeys(r.get("variant", "?") for r in reports))  # first-seen order
+    shifts = [s for s in [*sim.SHIFTS, "overall"] if all(s in r["rates"] for r in reports)]
+    cell = {}
+    for v in variants:
+        mine = [r for r in reports if r.get("variant", "?") == v]
+        for s in shifts:
+            eps = [e["success"] for r in mine for e in r["episodes"] if s == "overall" and e["shift"] != "standard"
+                   or e["shift"] == s]
+            cell[v, s] = (np.mean([r["rates"][s]["success"] for r in mine]), *wilson(sum(eps), len(eps)),
+                          len(eps), len(mine))
+    head = "| condition | " + " | ".join(f"{v} ({cell[v, shifts[0]][4]} seeds)" for v in variants)
+    lines = [head + (f" | {variants[-1]} - {variants[0]} |" if len(variants) > 1 else " |"),
+             "|---" * (len(variants) + 1 + (len(variants) > 1)) + "|"]
+    for s in shifts:
+        row = [f"{100 * cell[v, s][0]:.1f} ({100 * cell[v, s][1]:.0f}-{100 * cell[v, s][2]:.0f}, n={cell[v, s][3]})"
+               for v in variants]
+        diff = [f"{100 * (cell[variants[-1], s][0] - cell[variants[0], s][0]):+.1f}"] if len(variants) > 1 else []
+        lines.append(f"| {'**Overall**' if s == 'overall' else s} | " + " | ".join(row + diff) + " |")
+    if chart:
+        import cv2
+        bar, gap, h, colours = 14, 18, 200, [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170)]
+        img = np.full((h + 70, 40 + len(shifts) * (len(variants) * bar + gap), 3), 255, np.uint8)
+        for i, s in enumerate(shifts):
+            x0 = 40 + i * (len(variants) * bar + gap)
+            for j, v in enumerate(variants):
+                top = int(h + 10 - h * cell[v, s][0])
+                cv2.rectangle(img, (x0 + j * bar, top), (x0 + (j + 1) * bar - 2, h + 10), colours[j % 4], -1)
+            cv2.putText(img, s[:6], (x0, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+        for j, v in enumerate(variants):
+            cv2.putText(img, v, (40 + 90 * j, h + 55), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours[j % 4], 1)
+        for y in (0, 0.5, 1):
+            cv2.putText(img, f"{int(100 * y)}", (4, int(h + 14 - h * y)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+        cv2.imwrite(chart, img)
+    return "\n".join(lines)
+
+
+def chunk_latency(policies, obs, repeats=30):
+    """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm, for each policy;
+    the policies take turns, so that load from other processes hits them alike."""
+    device = next(policies[0].parameters()).device
     batch, sync = obs_to_batch(obs, device), (torch.cuda.synchronize if device.type == "cuda" else lambda: None)
-    for _ in range(3):
-        policy.sample_actions(batch)
-    times = []
-    for _ in range(repeats):
-        sync()
-        t0 = time.perf_counter()
-        policy.sample_actions(batch)
-        sync()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    times = [[] for _ in policies]
+    for i in range(3 + repeats):                                         # 3 warm-up rounds
+        for p, t in zip(policies, times):
+            sync()
+            t0 = time.perf_counter()
+            p.sample_actions(batch)
+            sync()
+            if i >= 3:
+                t.append(time.perf_counter() - t0)
+    return [float(np.median(t)) for t in times]
 
 
 def prefix_tokens(cfg):
@@ -142,8 +185,14 @@ def latency(policy, pi05_ckpt):
         base = model.Policy(model.ModelConfig(**{**policy.cfg.__dict__, "variant": "pi05"})).deploy()
         name = "pi05 (same size, untrained)"
     obs, _ = sim.PickPlaceEnv().reset(seed=EVAL_SEED)
-    rows = [(name, base.to(next(policy.parameters()).device)), (f"{policy.cfg.variant} (deployed)", policy)]
-    t = [chunk_latency(p, obs) for _, p in rows]
+    rows = [(name, base), (f"{policy.cfg.variant} (deployed)", policy)]
+    for n in (256, 1024):  # dense prefixes standing in for GaussianDream's 1024 tokens; untrained, timing only
+        g = math.isqrt(n)
+        cfg = model.ModelConfig(**{**policy.cfg.__dict__, "n_state_tokens": n,
+                                   "field_size": max(g, policy.cfg.field_size)})
+        rows.append((f"dense prefix, {n} + {cfg.n_pred_tokens} world tokens (untrained)", model.Policy(cfg).deploy()))
+    device = next(policy.parameters()).device
+    t = chunk_latency([p.to(device) for _, p in rows], obs)
     print("| policy | prefix tokens | ms / action chunk | ratio |\n|---|---|---|---|")
     for (n, p), ti in zip(rows, t):
         print(f"| {n} | {prefix_tokens(p.cfg)} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
@@ -175,7 +224,18 @@ def main(argv=None):
     p.add_argument("--visualize", action="store_true", help="write the decoded-world figure and stop")
     p.add_argument("--latency", action="store_true", help="time one action chunk against pi05 and stop")
     p.add_argument("--pi05-ckpt", default="runs/pi05/ckpt.pt", help="baseline checkpoint for --latency")
+    p.add_argument("--compare", nargs="+", metavar="REPORT", help="print the main table from report.json files "
+                   "(baseline variant first) and write --chart, then stop")
+    p.add_argument("--chart", default="results/main_table.png", help="bar chart written by --compare")
     args = p.parse_args(argv)
+    if args.compare:
+        missing = [r for r in args.compare if not os.path.exists(r)]
+        if missing:
+            print(f"error: no report at {', '.join(missing)}; write one with: python evaluate.py --shift all",
+                  file=sys.stderr)
+            return 2
+        print(compare(args.compare, args.chart))
+        return 0
     if args.shift != "all" and args.shift not in sim.SHIFTS:
         p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
     if not 1 <= args.level <= 5:
@@ -199,7 +259,10 @@ def main(argv=None):
         return 0
     shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
     out = args.out or os.path.join(os.path.dirname(args.ckpt), f"eval_{args.shift}_l{args.level}")
-    report = evaluate(policy, shifts, args.episodes, args.seed, args.level, args.exec_steps, out, args.videos)
+    meta = {"variant": policy.cfg.variant, "ckpt": args.ckpt, "train_seed": ckpt["train_config"]["seed"],
+            "train_steps": ckpt["step"]}
+    report = evaluate(policy, shifts, args.episodes, args.seed, args.level, args.exec_steps, out, args.videos,
+                      meta=meta)
     print_table(report)
     print(f"report: {os.path.join(out, 'report.json')}")
     return 0

@@ -44,7 +44,7 @@ class ModelConfig:
     mlp_ratio: int = 4              # MLP hidden width / model width
     init_std: float = 0.02          # std of the normal init of linear layers, embeddings and learned tokens
     stem_channels: int = 32         # channels of the conv stem
-    stem_layers: int = 3            # stride-2 3x3 convs in the stem: image_size / 2**stem_layers tokens per side
+    stem_layers: int = 4            # stride-2 3x3 convs in the stem: image_size / 2**stem_layers tokens per side
     vocab: tuple = (PAD, UNK)       # word vocabulary (Tokenizer.build), index 0 pad, 1 unk
     max_text_len: int = 16          # language tokens (longer instructions are truncated)
     n_state_tokens: int = 16        # N_s World State Tokens, a perfect square (sqrt x sqrt spatial grid)

@@ -1198,6 +1198,25 @@ def test_wilson_interval():
     assert evaluate.wilson(0, 10)[0] == 0.0 and evaluate.wilson(10, 10)[1] == 1.0
 
 
+def test_compare_pools_seeds_and_differences(tmp_path):
+    def report(variant, wins):  # wins: successes out of 10 per condition
+        eps = [{"shift": sh, "success": i < wins[sh]} for sh in ("standard", "camera") for i in range(10)]
+        rates = {sh: {"success": wins[sh] / 10} for sh in ("standard", "camera")}
+        rates["overall"] = {"success": wins["camera"] / 10}
+        path = tmp_path / f"{variant}_{wins['standard']}.json"
+        path.write_text(json.dumps({"variant": variant, "episodes": eps, "rates": rates}))
+        return str(path)
+    paths = [report("pi05", {"standard": 8, "camera": 2}), report("pi05", {"standard": 6, "camera": 4}),
+             report("full", {"standard": 9, "camera": 7})]
+    table = evaluate.compare(paths, str(tmp_path / "chart.png")).splitlines()
+    assert table[0] == "| condition | pi05 (2 seeds) | full (1 seeds) | full - pi05 |"
+    lo, hi = evaluate.wilson(6, 20)                                       # camera, pi05: 2 + 4 of 20 pooled
+    assert table[3] == f"| camera | 30.0 ({100 * lo:.0f}-{100 * hi:.0f}, n=20) | 70.0 (40-89, n=10) | +40.0 |"
+    assert table[4].startswith("| **Overall** | 30.0") and table[2].endswith("| +20.0 |")
+    assert os.path.getsize(tmp_path / "chart.png") > 500
+    assert evaluate.main(["--compare", str(tmp_path / "missing.json")]) == 2
+
+
 def test_gaussian_source_pixels_agree_between_model_and_sim(demo):
     ep, s, f = demo[0], 4, 16
     depth = ep["depth"][5][:, s // 2::s, s // 2::s]                      # (V, f, f) each Gaussian's pixel
