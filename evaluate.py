@@ -23,6 +23,7 @@ import model
 import sim
 
 EVAL_SEED = 1_000_000
+EXEC_STEPS = 2  # actions run per chunk; chosen on validation seeds 2,000,000+ (1: 97%, 2: 93%, 4: 87%, 8: 50% of 30)
 
 
 def wilson(successes, n, z=1.96):
@@ -119,17 +120,22 @@ def compare(paths, chart=None):
     seeds (reports), with a 95% Wilson interval over all pooled episodes, and the difference last minus first
     variant. Writes a bar chart PNG (OpenCV) when `chart` is given. Returns the table as markdown."""
     reports = [json.load(open(p)) for p in paths]
+    protocol = {(r.get("level"), r.get("exec_steps")) for r in reports}
+    if len(protocol) > 1:
+        raise ValueError(f"reports of different protocols (level, exec_steps) {sorted(protocol)} cannot be pooled")
     variants = list(dict.fromkeys(r.get("variant", "?") for r in reports))  # first-seen order
     shifts = [s for s in [*sim.SHIFTS, "overall"] if all(s in r["rates"] for r in reports)]
     cell = {}
     for v in variants:
         mine = [r for r in reports if r.get("variant", "?") == v]
         for s in shifts:
-            eps = [e["success"] for r in mine for e in r["episodes"] if s == "overall" and e["shift"] != "standard"
-                   or e["shift"] == s]
+            pooled = [x for x in shifts if x not in ("standard", "overall")] or ["standard"]  # as evaluate() pools
+            eps = [e["success"] for r in mine for e in r["episodes"]
+                   if e["shift"] in (pooled if s == "overall" else [s])]
             cell[v, s] = (np.mean([r["rates"][s]["success"] for r in mine]), *wilson(sum(eps), len(eps)),
                           len(eps), len(mine))
-    head = "| condition | " + " | ".join(f"{v} ({cell[v, shifts[0]][4]} seeds)" for v in variants)
+    seeds = {v: cell[v, shifts[0]][4] for v in variants}
+    head = "| condition | " + " | ".join(f"{v} ({seeds[v]} seed{'s' * (seeds[v] > 1)})" for v in variants)
     lines = [head + (f" | {variants[-1]} - {variants[0]} |" if len(variants) > 1 else " |"),
              "|---" * (len(variants) + 1 + (len(variants) > 1)) + "|"]
     for s in shifts:
@@ -139,19 +145,21 @@ def compare(paths, chart=None):
         lines.append(f"| {'**Overall**' if s == 'overall' else s} | " + " | ".join(row + diff) + " |")
     if chart:
         import cv2
-        bar, gap, h, colours = 14, 18, 200, [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170)]
+        bar, gap, h, colours = 20, 24, 200, [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170)]
         img = np.full((h + 70, 40 + len(shifts) * (len(variants) * bar + gap), 3), 255, np.uint8)
         for i, s in enumerate(shifts):
             x0 = 40 + i * (len(variants) * bar + gap)
             for j, v in enumerate(variants):
                 top = int(h + 10 - h * cell[v, s][0])
                 cv2.rectangle(img, (x0 + j * bar, top), (x0 + (j + 1) * bar - 2, h + 10), colours[j % 4], -1)
-            cv2.putText(img, s[:6], (x0, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+            cv2.putText(img, s[:8], (x0, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
         for j, v in enumerate(variants):
             cv2.putText(img, v, (40 + 90 * j, h + 55), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours[j % 4], 1)
         for y in (0, 0.5, 1):
             cv2.putText(img, f"{int(100 * y)}", (4, int(h + 14 - h * y)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
-        cv2.imwrite(chart, img)
+        os.makedirs(os.path.dirname(chart) or ".", exist_ok=True)
+        if not cv2.imwrite(chart, img):
+            raise RuntimeError(f"OpenCV could not write the chart {chart}")
     return "\n".join(lines)
 
 
@@ -198,13 +206,20 @@ def latency(policy, pi05_ckpt):
         print(f"| {n} | {prefix_tokens(p.cfg)} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
 
 
+def report_meta(ckpt, path):
+    """What a report records of the checkpoint it evaluated (compare() groups reports by variant)."""
+    return {"variant": ckpt["model_config"]["variant"], "ckpt": path, "train_seed": ckpt["train_config"]["seed"],
+            "train_steps": ckpt["step"]}
+
+
 def after_training(ckpt_path, episodes):
     """What train.py runs at the end: a short standard evaluation and the decoded-world figure."""
     import train
     ckpt = train.load_checkpoint(ckpt_path)
     out_dir = os.path.join(os.path.dirname(ckpt_path), "eval")
     policy = train.build_policy(ckpt).deploy()
-    report = evaluate(policy, ["standard"], episodes, EVAL_SEED, 3, 4, out_dir, videos=1)
+    report = evaluate(policy, ["standard"], episodes, EVAL_SEED, 3, EXEC_STEPS, out_dir, videos=1,
+                      meta=report_meta(ckpt, ckpt_path))
     print_table(report)
     if ckpt["model_config"]["variant"] not in ("pi05", "tokens"):
         print("figure:", train.world_figure(ckpt, os.path.join(os.path.dirname(ckpt_path), "world.png")))
@@ -217,7 +232,7 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=50, help="episodes per condition")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="first episode seed")
     p.add_argument("--level", type=int, default=3, help="shift strength 1-5")
-    p.add_argument("--exec-steps", type=int, default=4, help="actions executed per predicted chunk")
+    p.add_argument("--exec-steps", type=int, default=EXEC_STEPS, help="actions executed per predicted chunk")
     p.add_argument("--videos", type=int, default=3, help="MP4s of the first episodes of each condition")
     p.add_argument("--out", default="", help="report folder (default: <ckpt folder>/eval_<shift>)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -259,10 +274,8 @@ def main(argv=None):
         return 0
     shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
     out = args.out or os.path.join(os.path.dirname(args.ckpt), f"eval_{args.shift}_l{args.level}")
-    meta = {"variant": policy.cfg.variant, "ckpt": args.ckpt, "train_seed": ckpt["train_config"]["seed"],
-            "train_steps": ckpt["step"]}
     report = evaluate(policy, shifts, args.episodes, args.seed, args.level, args.exec_steps, out, args.videos,
-                      meta=meta)
+                      meta=report_meta(ckpt, args.ckpt))
     print_table(report)
     print(f"report: {os.path.join(out, 'report.json')}")
     return 0

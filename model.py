@@ -123,8 +123,9 @@ def sinusoid(x, dim, min_period, max_period):
 def grid_sincos(g, dim):
     """(g*g, dim) fixed 2D sine-cosine position embedding of a g x g grid (ViT/MAE): half the channels encode
     the row, half the column. Fixed, so that "where" is readable from the first step of training."""
+    assert dim % 4 == 0, "grid_sincos needs a width divisible by 4"
     pos = torch.arange(g, dtype=torch.float32) / g
-    row, col = (sinusoid(x, dim // 2, 1 / g, 2.0) for x in torch.meshgrid(pos, pos, indexing="ij"))
+    row, col = (sinusoid(x, dim // 2, 1 / g, 2.0) for x in torch.meshgrid(pos, pos, indexing="ij"))  # periods 1/g..2
     return torch.cat([row, col], -1).flatten(0, 1)
 
 
@@ -152,8 +153,8 @@ def unproject(depth, K, viewmat, image_size):
 
 class Block(nn.Module):
     """Pre-norm transformer layer. The backbone's has plain RMSNorm; the expert's (adaptive) has adaRMSNorm on the
-    flow time (pi0.5: scale, shift and a zero-initialised residual gate) and also attends to the backbone's keys and
-    values of the same layer, which the backbone never attends back to."""
+    flow time (pi0.5: scale, shift and a residual gate) and also attends to the backbone's keys and values of the
+    same layer, which the backbone never attends back to."""
 
     def __init__(self, cfg, width, adaptive):
         super().__init__()
@@ -182,7 +183,8 @@ class Block(nn.Module):
 
 class Backbone(nn.Module):
     """The "PaliGemma" prefix encoder (eq:world_backbone). Teaching scale: a small transformer trained from scratch
-    with learned absolute positions stands in for Gemma-2B, a strided conv stem for SigLIP; no pretrained weights."""
+    stands in for Gemma-2B, a strided conv stem (RGB plus x, y coordinate planes, CoordConv) for SigLIP; fixed 2D
+    sin-cos positions for the image tokens, learned ones for the words; no pretrained weights."""
 
     def __init__(self, cfg):
         super().__init__()

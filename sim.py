@@ -21,6 +21,7 @@ import argparse
 import os
 import sys
 import time
+import zipfile
 
 import numpy as np
 
@@ -201,7 +202,7 @@ class RGBDRenderer:
         return rgb, depth, lut[np.minimum(segid, self.scene.ngeom)]
 
 class PickPlaceEnv:
-    """Pick the named object, place it on the named plate.
+    """Pick the red cube, place it on the pink plate (TASK); the instruction names both.
 
     Action (4,) float, one per control step (10 Hz):
       [0:3] dx, dy, dz  gripper (tool centre point) displacement asked for this step, world frame, metres,
@@ -546,7 +547,7 @@ def _demo_format(path):
     try:
         with np.load(path) as f:
             return str(f["format"]) if "format" in f.files else None
-    except (OSError, ValueError):                                        # truncated or not an npz: collect again
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):          # truncated or not an npz: collect again
         return None
 
 

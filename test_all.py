@@ -142,6 +142,9 @@ def test_demo_cache_of_another_format_is_collected_again(tmp_path):
     assert "format" not in np.load(path).files
     sim.collect(1, seed=7, out_dir=str(tmp_path), verbose=False)
     assert str(np.load(path)["format"]) == sim.DEMO_FORMAT               # collected again, same episode
+    stamp = os.stat(path).st_mtime_ns
+    sim.collect(1, seed=7, out_dir=str(tmp_path), verbose=False)
+    assert os.stat(path).st_mtime_ns == stamp                            # a current cache is reused
     np.testing.assert_array_equal(np.load(path)["action"], fresh["action"])
 
 
@@ -755,6 +758,20 @@ def test_shapes_every_variant(variant):
         assert torch.equal(fut[k], w[k][:, None].expand_as(fut[k]))
 
 
+def test_stem_coordinates_and_open_expert_gates():
+    policy = model.Policy(model.ModelConfig(variant="pi05"))
+    x, y = policy.backbone.coords                                         # (H, W) each
+    assert x[0, 0] == -1 and x[0, -1] == 1 and torch.all(x[:, 5] == x[0, 5])  # x runs along the width
+    assert y[0, 0] == -1 and y[-1, 0] == 1 and torch.all(y[5] == y[5, 0])
+    pos = policy.backbone.img_pos.view(4, 4, -1)                          # (row, col, d)
+    half = pos.shape[-1] // 2
+    assert torch.equal(pos[0, :, :half], pos[0, :1, :half].expand(4, -1))  # first half: the row only
+    assert torch.equal(pos[:, 0, half:], pos[:1, 0, half:].expand(4, -1))  # second half: the column only
+    for block in policy.expert.layers:                                    # scale/shift 0, gates g1 = g2 = 1
+        bias = block.mod.bias.view(6, -1)
+        assert torch.all(bias[[2, 5]] == 1) and torch.all(bias[[0, 1, 3, 4]] == 0) and not block.mod.weight.any()
+
+
 def test_unknown_variant_raises():
     with pytest.raises(ValueError, match="pi05"):
         tiny_cfg("gaussiandream")
@@ -1139,7 +1156,7 @@ def test_ddp_two_processes_end_with_identical_weights(tiny_run, tmp_path):
     import torch.multiprocessing as mp
     data, _ = tiny_run
     tiny = train.tiny(train.TrainConfig(data_dir=data, out=str(tmp_path / "ddp")))
-    cfg = train.TrainConfig(**{**dataclasses.asdict(tiny), "steps": 3})
+    cfg = train.TrainConfig(**{**dataclasses.asdict(tiny), "steps": 3, "device": "cpu"})  # gloo, also on a GPU box
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -1209,7 +1226,7 @@ def test_compare_pools_seeds_and_differences(tmp_path):
     paths = [report("pi05", {"standard": 8, "camera": 2}), report("pi05", {"standard": 6, "camera": 4}),
              report("full", {"standard": 9, "camera": 7})]
     table = evaluate.compare(paths, str(tmp_path / "chart.png")).splitlines()
-    assert table[0] == "| condition | pi05 (2 seeds) | full (1 seeds) | full - pi05 |"
+    assert table[0] == "| condition | pi05 (2 seeds) | full (1 seed) | full - pi05 |"
     lo, hi = evaluate.wilson(6, 20)                                       # camera, pi05: 2 + 4 of 20 pooled
     assert table[3] == f"| camera | 30.0 ({100 * lo:.0f}-{100 * hi:.0f}, n=20) | 70.0 (40-89, n=10) | +40.0 |"
     assert table[4].startswith("| **Overall** | 30.0") and table[2].endswith("| +20.0 |")

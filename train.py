@@ -204,7 +204,7 @@ def profile_step(cfg, variant="full", steps=5):
     print(f"| {variant} step, batch {cfg.batch_size} | ms | share of the {total:.0f} ms step |\n|---|---|---|")
     for k in parts:  # rasterizer (forward) is inside losses; its backward is inside backward
         print(f"| {k} | {ms.get(k, 0):.0f} | {ms.get(k, 0) / total:.0%} |")
-    back = sum(v for k, v in ms.items() if "_RenderTilesBackward" in k or "RenderTiles" in k and "Backward" in k)
+    back = ms.get("_RenderTilesBackward", 0.0)                          # the hand-written backward
     print(f"| rasterizer backward (inside backward) | {back:.0f} | {back / total:.0%} |")
 
 
@@ -288,6 +288,9 @@ def distributed(device):
         return 0, 1, device
     rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
     if device.type == "cuda":
+        if local >= torch.cuda.device_count():
+            raise RuntimeError(f"LOCAL_RANK {local} but only {torch.cuda.device_count()} GPUs; use "
+                               f"--nproc_per_node <= {torch.cuda.device_count()} or --device cpu")
         device = torch.device("cuda", local)
         torch.cuda.set_device(device)
     if not dist.is_initialized():
@@ -310,7 +313,7 @@ def train(cfg, weights, resume=False, model_overrides=None):
     if cfg.render_batch > cfg.batch_size // world:
         raise ValueError(f"render_batch {cfg.render_batch} exceeds the per-process batch {cfg.batch_size // world}")
     torch.manual_seed(cfg.seed + 100_003 * rank)                         # ranks draw different flow noise
-    rng = np.random.default_rng(cfg.seed)                                # same stream, disjoint shards
+    rng = np.random.default_rng(cfg.seed if world == 1 else [cfg.seed, rank])  # and different batches
     if rank == 0:                                                        # one writer for the demo cache
         files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=cfg.data_dir)
     if world > 1:
@@ -339,13 +342,18 @@ def train(cfg, weights, resume=False, model_overrides=None):
             torch.set_rng_state(prior["rng"]["torch"])
             if device.type == "cuda" and prior["rng"]["cuda"] is not None:
                 torch.cuda.set_rng_state_all(prior["rng"]["cuda"])
+        else:  # only rank 0's streams were saved: each rank starts a fresh one, not a replay of step 0's batches
+            rng = np.random.default_rng([cfg.seed, rank, step])
+            torch.manual_seed(int(rng.integers(2 ** 62)))
         print(f"resumed {ckpt_path} at step {step}")
-    ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())
-    ema.to(device).eval().requires_grad_(False)
     net = policy                                                         # what train_step calls
-    if world > 1:  # DDP broadcasts rank 0's weights, then averages gradients every step
-        unused = not all(asdict(weights).values())                       # a switched-off term can starve the head
-        net = torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=unused)
+    if world > 1:
+        # DDP broadcasts rank 0's weights, then averages gradients every step. Unused parameters are allowed: a
+        # switched-off term, or a step whose sampled horizons all fall past the episode's end, leaves part of the
+        # head without a gradient. A rank that stops (a non-finite loss) makes torchrun stop the others.
+        net = torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
+    ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())  # after the broadcast
+    ema.to(device).eval().requires_grad_(False)
 
     saved = {"step": prior["step"] if prior is not None else None}
 
