@@ -40,7 +40,8 @@ def obs_to_batch(obs, device):
     """One env observation -> the policy's batch-of-one input (images float in [0,1], (1,V,3,H,W))."""
     return {"rgb": torch.from_numpy(obs["rgb"]).permute(0, 3, 1, 2)[None].float().div(255).to(device),
             "state": torch.from_numpy(obs["state"])[None].to(device), "instruction": [obs["instruction"]],
-            "K": torch.from_numpy(obs["K"])[None].to(device), "viewmat": torch.from_numpy(obs["viewmat"])[None].to(device)}
+            "K": torch.from_numpy(obs["K"])[None].to(device),
+            "viewmat": torch.from_numpy(obs["viewmat"])[None].to(device)}
 
 
 def run_episode(env, policy, seed, exec_steps, frames=None):

@@ -8,7 +8,8 @@
 
 A pixel without a surface (valid = False) is excluded from depth and alpha: missing depth is never read as
 "far" or "transparent". Every weight lives in LossWeights; a weight of 0 switches its term off (the
-supervision ablations) and skips computing that term (the render itself still runs while any image term is on). The renderer is splat.rasterize; nothing here knows about MuJoCo.
+supervision ablations) and skips computing that term (the render itself still runs while any image term is on).
+The renderer is splat.rasterize; nothing here knows about MuJoCo.
 """
 import math
 from dataclasses import dataclass

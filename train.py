@@ -26,7 +26,7 @@ import model
 import sim
 
 CKPT_FORMAT = "gaussiandream-pp-teaching/1"
-TINY_MODEL = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # the --tiny smoke setting's model
+TINY_MODEL = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # the --tiny setting's model
 
 
 @dataclass
@@ -92,7 +92,8 @@ class Demos:
         if pad:
             rgb[keep:], offset = random_shift(rgb[keep:], pad, rng)      # offset (B-keep, V, 2) pixels
             K[keep:, :, :2, 2] -= offset
-        return {"rgb": rgb, "state": torch.from_numpy(A["state"][idx]), "instruction": [self.instructions[i] for i in idx],
+        return {"rgb": rgb, "state": torch.from_numpy(A["state"][idx]),
+                "instruction": [self.instructions[i] for i in idx],
                 "K": K, "viewmat": torch.from_numpy(A["viewmat"][idx]), "actions": torch.from_numpy(A["action"][steps])}
 
     def images(self, idx, size):
