@@ -214,14 +214,15 @@ def report_meta(ckpt, path):
 
 
 def after_training(ckpt_path, episodes):
-    """What train.py runs at the end: a short standard evaluation and the decoded-world figure."""
+    """What train.py runs at the end: a short standard evaluation (none for episodes=0) and the decoded-world
+    figure."""
     import train
     ckpt = train.load_checkpoint(ckpt_path)
-    out_dir = os.path.join(os.path.dirname(ckpt_path), "eval")
-    policy = train.build_policy(ckpt).deploy()
-    report = evaluate(policy, ["standard"], episodes, EVAL_SEED, 3, EXEC_STEPS, out_dir, videos=1,
-                      meta=report_meta(ckpt, ckpt_path))
-    print_table(report)
+    if episodes > 0:
+        out_dir = os.path.join(os.path.dirname(ckpt_path), "eval")
+        policy = train.build_policy(ckpt).deploy()
+        print_table(evaluate(policy, ["standard"], episodes, EVAL_SEED, 3, EXEC_STEPS, out_dir, videos=1,
+                             meta=report_meta(ckpt, ckpt_path)))
     if ckpt["model_config"]["variant"] not in ("pi05", "tokens"):
         print("figure:", train.world_figure(ckpt, os.path.join(os.path.dirname(ckpt_path), "world.png")))
 
@@ -256,6 +257,8 @@ def main(argv=None):
         p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
     if not 1 <= args.level <= 5:
         p.error(f"--level must be in 1..5, got {args.level}")
+    if args.episodes < 1:
+        p.error(f"--episodes must be at least 1, got {args.episodes}")
     if args.exec_steps < 1:
         p.error(f"--exec-steps must be at least 1, got {args.exec_steps}")
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
