@@ -158,18 +158,24 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
     return loss.detach(), terms
 
 
-def bench(cfg, variants, steps=8):
-    """Median training-step time of each variant at the same batch size, interleaved in one run."""
+def bench_setup(cfg, variants):
+    """Up to 40 cached demos and, per variant, a fresh policy with its optimiser (for --bench and --profile)."""
     files = sim.collect(min(cfg.episodes, 40), seed=cfg.data_seed, out_dir=cfg.data_dir, verbose=False)
     vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
-    rng, times, runs = np.random.default_rng(0), {v: [] for v in variants}, {}
-    for v in variants:
-        mcfg = model.ModelConfig(variant=v, vocab=vocab)
+    cfgs = {v: model.ModelConfig(variant=v, vocab=vocab) for v in variants}
+    demos = Demos(files, cfgs[variants[0]].chunk, cfgs[variants[0]].horizons, cfgs[variants[0]].field_size)
+    runs = {}
+    for v, mcfg in cfgs.items():
         policy = model.Policy(mcfg)
+        policy.set_normalization(*demos.stats())
         runs[v] = (policy, torch.optim.AdamW(policy.parameters(), lr=cfg.lr))
-    demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
-    for p, _ in runs.values():
-        p.set_normalization(*demos.stats())
+    return demos, runs
+
+
+def bench(cfg, variants, steps=8):
+    """Median training-step time of each variant at the same batch size, interleaved in one run."""
+    demos, runs = bench_setup(cfg, variants)
+    rng, times = np.random.default_rng(0), {v: [] for v in variants}
     for i in range(steps + 2):                                           # 2 warm-up rounds
         for v in variants:
             t0 = time.perf_counter()
@@ -186,13 +192,8 @@ def bench(cfg, variants, steps=8):
 def profile_step(cfg, variant="full", steps=5):
     """Where one training step's time goes: torch.profiler over `steps` steps (after 2 warm-up steps), summed
     by the labels train_step, Policy.forward and losses.render put on each part."""
-    files = sim.collect(min(cfg.episodes, 40), seed=cfg.data_seed, out_dir=cfg.data_dir, verbose=False)
-    mcfg = model.ModelConfig(variant=variant, vocab=model.Tokenizer.build([str(np.load(f)["instruction"])
-                                                                          for f in files]))
-    demos, policy, rng = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size), model.Policy(mcfg), \
-        np.random.default_rng(0)
-    policy.set_normalization(*demos.stats())
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr)
+    demos, runs = bench_setup(cfg, [variant])
+    (policy, opt), rng = runs[variant], np.random.default_rng(0)
     run = lambda: train_step(policy, opt, demos, cfg, losses.LossWeights(), rng, torch.device("cpu"))  # noqa: E731
     run(), run()
     with profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -468,8 +469,11 @@ def main(argv=None):
     args = parse_args(argv)
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)})
-    if args.bench or args.profile:
-        bench(cfg, model.VARIANTS) if args.bench else profile_step(cfg, args.variant)
+    if args.bench:
+        bench(cfg, model.VARIANTS)
+        return
+    if args.profile:
+        profile_step(cfg, args.variant)
         return
     overrides = None
     if args.tiny:
