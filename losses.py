@@ -9,7 +9,7 @@
 A pixel without a surface (valid = False) is excluded from depth and alpha: missing depth is never read as
 "far" or "transparent". Every weight lives in LossWeights; a weight of 0 switches its term off (the
 supervision ablations) and skips computing that term (the render itself still runs while any image term is on).
-The renderer is splat.rasterize; nothing here knows about MuJoCo.
+The current and future images of a step go through one splat.rasterize call; nothing here knows about MuJoCo.
 """
 import math
 from dataclasses import dataclass
@@ -36,22 +36,22 @@ class LossWeights:
 
 
 def gaussian_window(size=11, sigma=1.5):
+    """The 1D Gaussian (size,) summing to 1; the 2D window is its outer product, so a blur is two 1D passes."""
     x = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
     g = torch.exp(-x ** 2 / (2 * sigma ** 2))
-    g = g / g.sum()
-    return g[:, None] * g[None, :]                                       # (size, size), sums to 1
+    return g / g.sum()
 
 
 def ssim(x, y, size=11, sigma=1.5, reduce=True):
     """Structural similarity of images x, y (B,C,H,W) in [0,1] with an 11x11 Gaussian window, zero-padded as in
     3DGS's ssim; the mean over pixels, or the per-pixel map (B,C,H,W) with reduce=False."""
-    C = x.shape[1]
-    w = gaussian_window(size, sigma).to(x)[None, None].expand(C, 1, size, size)
-    blur = lambda img: F.conv2d(img, w, padding=size // 2, groups=C)   # noqa: E731
-    mu_x, mu_y = blur(x), blur(y)
-    var_x = blur(x * x) - mu_x ** 2
-    var_y = blur(y * y) - mu_y ** 2
-    cov = blur(x * y) - mu_x * mu_y
+    stats = torch.cat([x, y, x * x, y * y, x * y], 1)                   # (B, 5C, H, W): one blur for all five
+    g = gaussian_window(size, sigma).to(x)
+    k = stats.shape[1]
+    stats = F.conv2d(stats, g.view(1, 1, size, 1).expand(k, 1, size, 1), padding=(size // 2, 0), groups=k)
+    stats = F.conv2d(stats, g.view(1, 1, 1, size).expand(k, 1, 1, size), padding=(0, size // 2), groups=k)
+    mu_x, mu_y, xx, yy, xy = stats.chunk(5, 1)                           # (B, C, H, W) each
+    var_x, var_y, cov = xx - mu_x ** 2, yy - mu_y ** 2, xy - mu_x * mu_y
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     s = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (var_x + var_y + c2))
     return s.mean() if reduce else s
@@ -63,9 +63,8 @@ def masked_mean(x, mask):
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
-def rgb_loss(pred, target, w):
-    l1 = (pred - target).abs().mean()
-    return l1 if w.ssim == 0 else (1 - w.ssim) * l1 + w.ssim * (1 - ssim(pred, target))
+GAUSS = ("means", "quats", "scales", "opacities", "sh")
+IMAGE = ("rgb", "depth", "valid", "K", "viewmat")
 
 
 def render(gauss, K, viewmat, size):
@@ -76,70 +75,79 @@ def render(gauss, K, viewmat, size):
                                viewmat, K, size, size)
 
 
-def render_terms(gauss, tgt, w, prefix, alpha_term=True):
-    """Render Gaussians (M,N,...) into M target images; return the RGB / depth (/ alpha) terms that are on.
+def image_terms(jobs, w):
+    """The RGB (L1 + D-SSIM), depth and alpha terms of every job, rendered in one rasterizer call: at these
+    sizes a call costs about the same for 1 image as for 4, the time goes into per-operation overhead.
 
-    tgt: "rgb" (M,3,S,S) in [0,1], "depth" (M,1,S,S) metres, "valid" (M,1,S,S) bool, "K" (M,3,3) at render
-    size S, "viewmat" (M,4,4).
+    jobs: {prefix: (gauss, tgt, alpha_term)}, gauss (M,N,...) one Gaussian set per image; tgt "rgb" (M,3,S,S) in
+    [0,1], "depth" (M,1,S,S) metres, "valid" (M,1,S,S) bool, "K" (M,3,3) at render size S, "viewmat" (M,4,4).
+    Returns {f"{prefix}_{term}": value} and {prefix: (rgb, depth, alpha)}.
     """
-    S = tgt["rgb"].shape[-1]
-    rgb, depth, alpha = render(gauss, tgt["K"], tgt["viewmat"], S)
-    for name, img in (("rgb", rgb), ("depth", depth), ("alpha", alpha)):
+    if not jobs or not (w.rgb or w.depth or w.alpha):
+        return {}, {}
+    gauss = {k: torch.cat([g[k] for g, _, _ in jobs.values()]) for k in GAUSS}
+    tgt = {k: torch.cat([t[k] for _, t, _ in jobs.values()]) for k in IMAGE}
+    images = render(gauss, tgt["K"], tgt["viewmat"], tgt["rgb"].shape[-1])
+    for name, img in zip(("rgb", "depth", "alpha"), images):
         if not torch.isfinite(img).all():
-            raise FloatingPointError(f"the renderer produced a non-finite {name} image ({prefix})")
-    terms = {}
-    if w.rgb:
-        terms[f"{prefix}_rgb"] = rgb_loss(rgb, tgt["rgb"], w)
-    if w.depth:
-        terms[f"{prefix}_depth"] = masked_mean((depth - tgt["depth"]).abs(), tgt["valid"])
-    if w.alpha and alpha_term:
-        terms[f"{prefix}_alpha"] = masked_mean(1 - alpha, tgt["valid"])
-    return terms, (rgb, depth, alpha)
+            raise FloatingPointError(f"the renderer produced a non-finite {name} image ({', '.join(jobs)})")
+    rgb, depth, alpha = images
+    l1 = (rgb - tgt["rgb"]).abs()                                        # (M, 3, S, S)
+    d_ssim = 1 - ssim(rgb, tgt["rgb"], reduce=False) if w.ssim else None  # (M, 3, S, S)
+    terms, out, start = {}, {}, 0
+    for prefix, (_, t, alpha_term) in jobs.items():
+        i = slice(start, start + len(t["rgb"]))
+        start = i.stop
+        out[prefix] = (rgb[i], depth[i], alpha[i])
+        if w.rgb:
+            terms[f"{prefix}_rgb"] = l1[i].mean() if d_ssim is None else \
+                (1 - w.ssim) * l1[i].mean() + w.ssim * d_ssim[i].mean()
+        if w.depth:
+            terms[f"{prefix}_depth"] = masked_mean((depth[i] - t["depth"]).abs(), t["valid"])
+        if w.alpha and alpha_term:
+            terms[f"{prefix}_alpha"] = masked_mean(1 - alpha[i], t["valid"])
+    return terms, out
 
 
 def repeat_views(gauss, V):
     """World Gaussians (B,N,...) -> one copy per view (B*V,N,...): both views see the same shared world."""
-    return {k: gauss[k].repeat_interleave(V, 0) for k in ("means", "quats", "scales", "opacities", "sh")}
+    return {k: gauss[k].repeat_interleave(V, 0) for k in GAUSS}
 
 
-def current_loss(world, tgt, w):
-    """L_cur (eq:current_objective). tgt as in render_terms with M = B*V (sample-major), plus "index" (B,) that
-    says which samples of the batch are rendered (a subset keeps the step cheap)."""
+def current_views(world, tgt):
+    """The images of L_cur (eq:current_objective): the Current World of the samples tgt["index"] (R,), once per
+    target view; tgt images are (R*V, ...) sample-major. Returns (gauss, tgt) for image_terms."""
     idx, V = tgt["index"], tgt["K"].shape[0] // len(tgt["index"])
-    gauss = repeat_views({k: world[k][idx] for k in ("means", "quats", "scales", "opacities", "sh")}, V)
-    terms, images = render_terms(gauss, tgt, w, "cur")
-    if w.reg:
-        terms["cur_reg"] = F.relu(world["scales"] - w.reg_scale).mean() / w.reg_scale
-    weights = {"rgb": w.rgb, "depth": w.depth, "alpha": w.alpha, "reg": w.reg}
-    return sum(weights[k.split("_")[1]] * v for k, v in terms.items()), terms, images
+    return repeat_views({k: world[k][idx] for k in GAUSS}, V), tgt
 
 
-def future_loss(world, tgt, w):
-    """L_fut (eq:future_objective), over the rendered samples tgt["index"] (R,) and horizon slots tgt["slot"]
-    (Hr,). tgt images are (R*Hr*V, ...) in (sample, slot, view) order, with the cameras of t+h; "horizon_valid"
-    (R,Hr) marks t+h inside the episode (only those are rendered); "flow" (R,Hr,N,3) is the exact flow of each
-    Gaussian's source pixel, "flow_valid" and "static" (R,Hr,N) say where it is defined and where nothing moved."""
+def future_views(world, tgt):
+    """The images of L_fut (eq:future_objective): the Future World of each rendered sample tgt["index"] (R,) and
+    horizon slot tgt["slot"] (Hr,) whose t+h lies inside the episode (tgt["horizon_valid"] (R,Hr)), once per view,
+    seen with the cameras of t+h; tgt images are (R*Hr*V, ...) in (sample, slot, view) order. Returns (gauss, tgt)
+    for image_terms, or None when no horizon is valid."""
     idx, slot, fut = tgt["index"], tgt["slot"], world["future"]
-    R, Hr = len(idx), len(slot)
-    V = tgt["K"].shape[0] // (R * Hr)
-    terms, images = {}, None
+    V = tgt["K"].shape[0] // (len(idx) * len(slot))
     pairs = tgt["horizon_valid"].flatten()                               # (R*Hr,) invalid horizons: no target
-    if pairs.any():
-        gauss = {k: fut[k][idx][:, slot].flatten(0, 1)[pairs] for k in ("means", "quats", "scales", "opacities", "sh")}
-        keep = pairs.repeat_interleave(V)                                # (R*Hr*V,)
-        img_tgt = {k: tgt[k][keep] for k in ("rgb", "depth", "valid", "K", "viewmat")}
-        terms, images = render_terms(repeat_views(gauss, V), img_tgt, w, "fut", alpha_term=False)
-    if fut.get("delta") is not None:                                     # residual futures (coupled, full)
-        motion = (fut["gate"][..., None] * fut["delta"])[idx][:, slot]  # (R, Hr, N, 3) m * delta_mu
-        ok = tgt["flow_valid"] & tgt["horizon_valid"][..., None]
-        if w.flow:
-            terms["fut_flow"] = masked_mean((motion - tgt["flow"]).abs().sum(-1), ok)
-        if w.stat:
-            terms["fut_stat"] = masked_mean(motion.abs().sum(-1), ok & tgt["static"])
-    weights = {"rgb": w.rgb, "depth": w.depth, "flow": w.flow, "stat": w.stat}  # no alpha: eq:future_objective
-    # w_h is uniform: every rendered (sample, horizon) image counts the same in the means above
-    loss = sum(weights[k.split("_")[1]] * v for k, v in terms.items())
-    return loss, terms, images
+    if not pairs.any():
+        return None
+    gauss = {k: fut[k][idx][:, slot].flatten(0, 1)[pairs] for k in GAUSS}
+    keep = pairs.repeat_interleave(V)                                    # (R*Hr*V,)
+    return repeat_views(gauss, V), {k: tgt[k][keep] for k in IMAGE}
+
+
+def motion_terms(world, tgt, w):
+    """L_flow and L_stat of L_fut (eq:future_objective) for residual futures: m * delta_mu of every Gaussian
+    against the exact 3D flow of its source pixel, "flow" (R,Hr,N,3), where "flow_valid" (R,Hr,N); and |m delta_mu|
+    where "static" says nothing moved."""
+    fut, terms = world["future"], {}
+    motion = (fut["gate"][..., None] * fut["delta"])[tgt["index"]][:, tgt["slot"]]  # (R, Hr, N, 3) m * delta_mu
+    ok = tgt["flow_valid"] & tgt["horizon_valid"][..., None]
+    if w.flow:
+        terms["fut_flow"] = masked_mean((motion - tgt["flow"]).abs().sum(-1), ok)
+    if w.stat:
+        terms["fut_stat"] = masked_mean(motion.abs().sum(-1), ok & tgt["static"])
+    return terms
 
 
 def action_loss(out):
@@ -151,15 +159,25 @@ def total_loss(out, targets, w):
     """eq:joint_objective. out: the policy's forward dict; targets: {"cur": ..., "fut": ...} or missing parts.
     Returns the scalar loss, a dict of float terms for the log and the rendered images (for figures)."""
     loss = action_loss(out)
-    terms, images = {"act": loss.detach()}, {}
+    terms, jobs, images = {"act": loss.detach()}, {}, {}
     world = out.get("world")
-    if world is not None and w.cur and "cur" in targets:
-        l_cur, t, images["cur"] = current_loss(world, targets["cur"], w)
-        loss, terms = loss + w.cur * l_cur, {**terms, **t}
-    if world is not None and world.get("future") is not None and w.fut and "fut" in targets:
-        l_fut, t, images["fut"] = future_loss(world, targets["fut"], w)
-        if t:
-            loss, terms = loss + w.fut * l_fut, {**terms, **t}
+    cur = world is not None and bool(w.cur) and "cur" in targets
+    fut = world is not None and world.get("future") is not None and bool(w.fut) and "fut" in targets
+    if cur:
+        jobs["cur"] = (*current_views(world, targets["cur"]), True)
+    if fut and (views := future_views(world, targets["fut"])) is not None:
+        jobs["fut"] = (*views, False)                                    # no alpha term: eq:future_objective
+    world_terms, images = image_terms(jobs, w)
+    if cur and w.reg:
+        world_terms["cur_reg"] = F.relu(world["scales"] - w.reg_scale).mean() / w.reg_scale
+    if fut and world["future"].get("delta") is not None:                 # residual futures (coupled, full)
+        world_terms.update(motion_terms(world, targets["fut"], w))
+    # w_h is uniform: every rendered (sample, horizon) image counts the same in the means of image_terms
+    lam = {"cur": w.cur, "fut": w.fut}
+    for name, value in world_terms.items():
+        prefix, term = name.split("_")
+        loss = loss + lam[prefix] * getattr(w, term) * value
+    terms.update(world_terms)
     if not torch.isfinite(loss):
         bad = [k for k, v in terms.items() if not math.isfinite(float(v.detach()))]
         raise FloatingPointError(f"non-finite loss; non-finite terms: {bad or 'the sum'}")

@@ -168,11 +168,17 @@ class Block(nn.Module):
                                  nn.Linear(cfg.mlp_ratio * width, width))
         self.mod = nn.Linear(width, 6 * width) if adaptive else None
 
-    def forward(self, x, mask, cond=None, prefix_kv=None):
+    def forward(self, x, mask, cond=None, prefix_kv=None, out=None):
+        """x (B, L, width) -> (B, L, width) and this layer's (k, v). out = (rows, n): compute the output only for
+        the last n tokens of the samples rows, (len(rows), n, width); the keys and values stay whole."""
         s1, b1, g1, s2, b2, g2 = (0, 0, 1, 0, 0, 1) if self.mod is None else self.mod(cond)[:, None].chunk(6, -1)
         qkv = self.qkv(self.norm1(x) * (1 + s1) + b1).unflatten(-1, (3, self.n_heads, -1))  # (B, L, 3, h, hd)
         q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (B, h, L, hd)
         kv = (k, v)
+        if out is not None:
+            rows, n = out
+            q, x = q[rows][:, :, q.shape[2] - n:], x[rows][:, x.shape[1] - n:]  # (B', h, n, hd), (B', n, width)
+            k, v, mask = k[rows], v[rows], mask[rows]
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)  # (B, h, Lp + L, hd)
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (B, h, L, hd)
@@ -201,7 +207,9 @@ class Backbone(nn.Module):
         self.layers = nn.ModuleList(Block(cfg, d, adaptive=False) for _ in range(cfg.n_layers))
         self.norm = nn.RMSNorm(d)
 
-    def forward(self, rgb, ids, text_mask, world=None):
+    def forward(self, rgb, ids, text_mask, world=None, out_rows=None):
+        """Returns the final hidden states (B, Lp, d), or with out_rows those of the world tokens of the samples
+        out_rows only (the last layer computes nothing else), the per-layer K/V, the key mask and stem features."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
         feat = self.stem(pix).unflatten(0, (B, V))  # (B, V, d, g, g)
@@ -212,9 +220,10 @@ class Backbone(nn.Module):
             x.append(world)  # (B, N_s + N_p, d)
             mask.append(torch.ones(B, world.shape[1], dtype=torch.bool, device=rgb.device))
         x, mask = torch.cat(x, 1), torch.cat(mask, 1)  # (B, Lp, d), (B, Lp)
-        kv = []
-        for block in self.layers:
-            x, kv_l = block(x, mask)  # bidirectional over the whole prefix
+        kv, n_world = [], 0 if world is None else world.shape[1]
+        for i, block in enumerate(self.layers):
+            last = out_rows is not None and i == len(self.layers) - 1
+            x, kv_l = block(x, mask, out=(out_rows, n_world) if last else None)  # bidirectional over the prefix
             kv.append(kv_l)
         return self.norm(x), kv, mask, feat
 
@@ -363,9 +372,9 @@ class WorldHead(nn.Module):
 class Prefix(NamedTuple):
     kv: list  # per layer (k, v), each (B, h, Lp, hd)
     mask: torch.Tensor  # (B, Lp) key padding mask, True = attend
-    h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL
-    h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05
-    h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05
+    h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL, None when encoded with out_rows
+    h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05; with out_rows (len(out_rows), N_s, d)
+    h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05; with out_rows (len(out_rows), N_p, d)
     img_feat: torch.Tensor  # (B, V, d, g, g) stem features
     state: torch.Tensor  # (B, S) normalised robot state
 
@@ -410,17 +419,20 @@ class Policy(nn.Module):
                 raise ValueError(f"{name} must be positive, got {x.tolist()}")
             getattr(self, name).copy_(x)
 
-    def encode(self, obs):
-        """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache."""
+    def encode(self, obs, out_rows=None):
+        """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache.
+        out_rows (training): the samples whose H^S, H^P the head will read. The expert reads only K/V, so nothing
+        else needs the last layer's output, which is then computed for those rows alone: the same values and
+        gradients, without a last-layer backward over the whole batch."""
         ids, text_mask = (x.to(obs["rgb"].device) for x in self.tokenizer.encode(obs["instruction"]))
         world = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None
-        h, kv, mask, feat = self.backbone(obs["rgb"], ids, text_mask, world)
+        h, kv, mask, feat = self.backbone(obs["rgb"], ids, text_mask, world, out_rows)
         n_vl = h.shape[1] - (0 if world is None else world.shape[1])
         h_s = h_p = None
         if world is not None:
             h_s, h_p = h[:, n_vl:].split([self.cfg.n_state_tokens, self.cfg.n_pred_tokens], 1)  # H^S, H^P
         state = (obs["state"] - self.state_mean) / self.state_std  # (B, S)
-        return Prefix(kv, mask, h[:, :n_vl], h_s, h_p, feat, state)
+        return Prefix(kv, mask, None if out_rows is not None else h[:, :n_vl], h_s, h_p, feat, state)
 
     def velocity(self, prefix, x_t, t):
         """v(x_t, t | prefix), normalised action units. x_t (B, H_a, A), t (B,) -> (B, H_a, A)."""
@@ -429,8 +441,11 @@ class Policy(nn.Module):
     def forward(self, batch, noise=None, time=None, world_index=None):
         """Training forward: flow-matching velocity and target, and (with a head) the decoded worlds of the
         samples world_index (default all; decoding only the samples that will be rendered saves the head's cost)."""
-        with record_function("backbone"):
-            prefix = self.encode(batch)
+        B = batch["rgb"].shape[0]
+        rows = torch.arange(B) if world_index is None else torch.as_tensor(world_index)
+        rows = rows.to(batch["rgb"].device)  # (R,) samples decoded by the head
+        with record_function("backbone"):  # the last layer's output only where the head reads it (none: pi05)
+            prefix = self.encode(batch, rows if self.head is not None else rows[:0])
         actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H_a, A)
         noise = torch.randn_like(actions) if noise is None else noise  # (B, H_a, A)
         if time is None:
@@ -443,10 +458,9 @@ class Policy(nn.Module):
             v = self.velocity(prefix, x_t, time)  # (B, H_a, A)
         world = None
         if self.head is not None:
-            i = slice(None) if world_index is None else world_index
-            with record_function("head"):
-                world = self.head(prefix.h_s[i], prefix.h_p[i], prefix.img_feat[i], batch["K"][i],
-                                  batch["viewmat"][i])
+            with record_function("head"):  # prefix.h_s, h_p hold the rows already
+                world = self.head(prefix.h_s, prefix.h_p, prefix.img_feat[rows], batch["K"][rows],
+                                  batch["viewmat"][rows])
         return {"v": v, "u": noise - actions, "world": world}
 
     @torch.no_grad()

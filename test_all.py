@@ -796,6 +796,27 @@ def test_prefix_never_sees_expert_tokens(variant):
     assert all(torch.equal(k, k0) and torch.equal(v, v0) for (k, v), (k0, v0) in zip(prefix.kv, kv))  # cache intact
 
 
+def test_last_layer_on_head_rows_only_is_exact():
+    """Training encodes with out_rows: the last layer computes only the world tokens the head reads. Values,
+    K/V and gradients must equal the whole-batch computation."""
+    cfg = tiny_cfg("full")
+    policy, batch = make_policy(cfg), make_batch(cfg)
+    rows = torch.tensor([1])
+    whole, part = policy.encode(batch), policy.encode(batch, rows)
+    assert part.h_vl is None and part.h_s.shape == (1, cfg.n_state_tokens, cfg.d_model)
+    assert torch.allclose(part.h_s, whole.h_s[rows], atol=1e-6) and torch.allclose(part.h_p, whole.h_p[rows], atol=1e-6)
+    assert all(torch.equal(k, k0) and torch.equal(v, v0) for (k, v), (k0, v0) in zip(part.kv, whole.kv))
+    grads = []
+    for prefix in (lambda: policy.encode(batch), lambda: policy.encode(batch, rows)):
+        policy.zero_grad()
+        p = prefix()
+        h_s, h_p = (p.h_s, p.h_p) if p.h_vl is None else (p.h_s[rows], p.h_p[rows])
+        ((h_s ** 2).sum() + h_p.sum() + sum(k.sum() for k, _ in p.kv)).backward()
+        grads.append([q.grad.clone() for q in policy.backbone.parameters()])
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(*grads))
+    assert policy.encode(batch, rows[:0]).h_s.shape[0] == 0             # pi05-like: no output rows at all
+
+
 @pytest.mark.parametrize("variant", TOKEN_VARIANTS)
 def test_world_tokens_condition_the_expert(variant):
     cfg = tiny_cfg(variant)
@@ -1012,7 +1033,20 @@ def test_ssim_identity_closed_form_and_symmetry():
     centre = losses.ssim(a, b, reduce=False)[0, 0, 16, 16]               # away from the zero-padded border
     assert abs(float(centre) - (2 * 0.3 * 0.6 + c1) / (0.3 ** 2 + 0.6 ** 2 + c1)) < 1e-4  # float32 var
     w = losses.gaussian_window()
-    assert w.shape == (11, 11) and abs(float(w.sum()) - 1) < 1e-6 and w[5, 5] == w.max()
+    assert w.shape == (11,) and abs(float(w.sum()) - 1) < 1e-6 and w[5] == w.max()
+
+
+def test_ssim_separable_blur_equals_the_dense_11x11_window():
+    g = torch.Generator().manual_seed(3)
+    x, y = torch.rand(2, 3, 20, 20, generator=g), torch.rand(2, 3, 20, 20, generator=g)
+    w = losses.gaussian_window()
+    win = (w[:, None] * w[None, :])[None, None].expand(3, 1, 11, 11)    # the 2D window of 3DGS's ssim
+    blur = lambda img: torch.nn.functional.conv2d(img, win, padding=5, groups=3)  # noqa: E731
+    mu_x, mu_y = blur(x), blur(y)
+    var_x, var_y, cov = blur(x * x) - mu_x ** 2, blur(y * y) - mu_y ** 2, blur(x * y) - mu_x * mu_y
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    ref = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (var_x + var_y + c2))
+    assert torch.allclose(losses.ssim(x, y, reduce=False), ref, atol=1e-5)
 
 
 def test_masked_terms_ignore_invalid_pixels():
@@ -1045,26 +1079,44 @@ def test_flow_and_static_terms_zero_for_perfect_prediction():
     tgt["horizon_valid"][:] = True
     w = losses.LossWeights(rgb=0, depth=0, alpha=0)
     with pytest.raises(KeyError):                                        # images are required when horizons exist
-        losses.future_loss(world, tgt, w)
+        losses.future_views(world, tgt)
     tgt["horizon_valid"][:] = False                                      # no valid horizon: nothing is supervised
-    _, terms, _ = losses.future_loss(world, tgt, w)
+    assert losses.future_views(world, tgt) is None
+    terms = losses.motion_terms(world, tgt, w)
     assert float(terms["fut_flow"]) == 0 and float(terms["fut_stat"]) == 0
     tgt["horizon_valid"][0, 0] = True
-    tgt["rgb"], tgt["depth"] = torch.zeros(8, 3, 4, 4), torch.zeros(8, 1, 4, 4)
-    tgt["valid"], tgt["viewmat"] = torch.zeros(8, 1, 4, 4, dtype=torch.bool), torch.eye(4).expand(8, 4, 4)
-    tgt["K"] = torch.tensor([[4.0, 0, 2], [0, 4, 2], [0, 0, 1]]).expand(8, 3, 3)
-    world["future"].update({k: torch.zeros(2, 4, 6, *s) for k, s in (("means", (3,)), ("quats", (4,)),
-                                                                      ("scales", (3,)), ("opacities", ()),
-                                                                      ("sh", (4, 3)))})
-    world["future"]["quats"][..., 0] = 1
-    _, terms, _ = losses.future_loss(world, tgt, w)
+    terms = losses.motion_terms(world, tgt, w)
     assert float(terms["fut_flow"]) == 0                                 # m * delta_mu equals the exact flow
     tgt["flow"] = tgt["flow"] + 0.01
-    _, terms, _ = losses.future_loss(world, tgt, w)
+    terms = losses.motion_terms(world, tgt, w)
     assert abs(float(terms["fut_flow"]) - 0.03) < 1e-6                   # L1 over xyz: 3 x 1 cm
     stat_motion = (motion[0, 1].abs().sum(-1))[static[0, 1]]
     expect = float(stat_motion.mean()) if len(stat_motion) else 0.0
     assert abs(float(terms["fut_stat"]) - expect) < 1e-7
+
+
+def test_one_render_call_gives_each_job_its_own_terms():
+    """image_terms renders current and future images together; each prefix's terms must equal rendering it alone,
+    and a job's perfect target gives zero L1 and depth error."""
+    g = torch.Generator().manual_seed(4)
+    sc = splat.bench_scene(3, 40, 16)
+    gauss = {"means": sc["means"], "quats": sc["quats"], "scales": sc["scales"] * 3, "opacities": sc["opacities"],
+             "sh": torch.rand(3, 40, 4, 3, generator=g) - 0.5}
+    rgb, depth, alpha = losses.render(gauss, sc["Ks"], sc["viewmats"], 16)
+    tgt = {"rgb": rgb.detach(), "depth": depth.detach(), "valid": alpha.detach() > 0.5, "K": sc["Ks"],
+           "viewmat": sc["viewmats"]}
+    tgt["rgb"][2] = torch.rand(3, 16, 16, generator=g)                  # image 2 is no perfect prediction
+    part = lambda d, i: {k: v[i] for k, v in d.items()}                  # noqa: E731
+    w = losses.LossWeights()
+    jobs = {"cur": (part(gauss, slice(0, 2)), part(tgt, slice(0, 2)), True),
+            "fut": (part(gauss, slice(2, 3)), part(tgt, slice(2, 3)), False)}
+    together, images = losses.image_terms(jobs, w)
+    alone = {**losses.image_terms({"cur": jobs["cur"]}, w)[0], **losses.image_terms({"fut": jobs["fut"]}, w)[0]}
+    assert set(together) == {"cur_rgb", "cur_depth", "cur_alpha", "fut_rgb", "fut_depth"}  # no future alpha
+    assert all(abs(float(together[k] - alone[k])) < 1e-6 for k in together)
+    assert float(together["cur_depth"]) < 1e-6 and float(together["cur_rgb"]) < 1e-6 < float(together["fut_rgb"])
+    assert images["cur"][0].shape == (2, 3, 16, 16) and images["fut"][1].shape == (1, 1, 16, 16)
+    assert losses.image_terms(jobs, losses.LossWeights(rgb=0, depth=0, alpha=0)) == ({}, {})
 
 
 def test_terms_switch_off_and_nonfinite_loss_is_loud():

@@ -2,7 +2,7 @@
 
 1. collects expert demos into data/demos if they are missing (sim.collect),
 2. trains the `full` variant: L = L_act + lambda_cur L_cur + lambda_fut L_fut (losses.py), rendering only a
-   subset of the batch and of the horizons each step (the world terms stay exact, they are just subsampled),
+   subset of the batch, the horizons and the views each step (the world terms stay exact, just subsampled),
 3. checkpoints atomically to runs/<variant>/ckpt.pt (resume with --resume),
 4. evaluates the deployed policy briefly and writes the decoded-world figure.
 
@@ -45,6 +45,7 @@ class TrainConfig:
     shift_pad: int = 4           # random-shift augmentation of the policy's images, pixels
     render_batch: int = 1        # samples of the batch whose worlds are decoded and rendered each step
     render_horizons: int = 1     # horizon slots rendered each step (drawn at random from the 4)
+    render_views: int = 1        # camera views rendered each step (drawn at random; the world is shared by both)
     render_size: int = 32        # supervision images are rendered at this size (targets area-downsampled)
     seed: int = 0
     out: str = ""                # run folder; default runs/<variant>
@@ -57,8 +58,8 @@ class TrainConfig:
 def tiny(cfg):
     """The smoke setting: seconds on a CPU, every code path exercised."""
     return TrainConfig(**{**asdict(cfg), "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1,
-                          "render_batch": 2, "render_horizons": 2, "eval_episodes": 1, "ckpt_every": 2,
-                          "log_every": 0.0})
+                          "render_batch": 2, "render_horizons": 2, "render_views": 2, "eval_episodes": 1,
+                          "ckpt_every": 2, "log_every": 0.0})
 
 
 class Demos:
@@ -96,25 +97,28 @@ class Demos:
                 "instruction": [self.instructions[i] for i in idx],
                 "K": K, "viewmat": torch.from_numpy(A["viewmat"][idx]), "actions": torch.from_numpy(A["action"][steps])}
 
-    def images(self, idx, size):
-        """Targets at render size, flattened to M*V images: rgb (M*V,3,S,S), depth and valid (M*V,1,S,S), K
-        scaled to S (M*V,3,3), viewmat (M*V,4,4)."""
-        A, H = self.arrays, self.arrays["rgb"].shape[2]
+    def images(self, idx, views, size):
+        """Targets of views (Vr,) at render size, flattened to M*Vr images: rgb (M*Vr,3,S,S), depth and valid
+        (M*Vr,1,S,S), K scaled to S (M*Vr,3,3), viewmat (M*Vr,4,4)."""
+        H = self.arrays["rgb"].shape[2]
+        A = {k: self.arrays[k][idx][:, views] for k in ("rgb", "valid", "depth", "K", "viewmat")}  # (M, Vr, ...)
         f = H // size
         pool = lambda x: x.reshape(*x.shape[:-2], size, f, size, f)    # noqa: E731
-        rgb = pool(torch.from_numpy(A["rgb"][idx]).permute(0, 1, 4, 2, 3).float() / 255).mean((-3, -1))
-        valid = pool(torch.from_numpy(A["valid"][idx])).all(-1).all(-2)[:, :, None]
-        depth = pool(torch.from_numpy(A["depth"][idx])).mean((-3, -1))[:, :, None]  # mixed only where invalid
-        K = torch.from_numpy(A["K"][idx]).clone()
+        rgb = pool(torch.from_numpy(A["rgb"]).permute(0, 1, 4, 2, 3).float() / 255).mean((-3, -1))
+        valid = pool(torch.from_numpy(A["valid"])).all(-1).all(-2)[:, :, None]
+        depth = pool(torch.from_numpy(A["depth"])).mean((-3, -1))[:, :, None]  # mixed only where invalid
+        K = torch.from_numpy(A["K"]).clone()
         K[..., :2, :] *= size / H                                        # pixel centres stay at (j+0.5, i+0.5)
-        flat = lambda x: x.flatten(0, 1)                                 # noqa: E731  (M*V, ...)
+        flat = lambda x: x.flatten(0, 1)                                 # noqa: E731  (M*Vr, ...)
         return {"rgb": flat(rgb), "depth": flat(depth), "valid": flat(valid), "K": flat(K),
-                "viewmat": flat(torch.from_numpy(A["viewmat"][idx]))}
+                "viewmat": flat(torch.from_numpy(A["viewmat"]))}
 
     def world_targets(self, idx, rng, cfg, future):
-        """Current targets for idx, and future targets for cfg.render_horizons random slots (eq:future_render)."""
+        """Current targets for idx, and future targets for cfg.render_horizons random slots (eq:future_render),
+        both seen from the same cfg.render_views random views."""
         A, s = self.arrays, self.arrays["rgb"].shape[2] // self.field
-        targets = {"cur": {**self.images(idx, cfg.render_size), "index": torch.arange(len(idx))}}
+        views = np.sort(rng.choice(A["rgb"].shape[1], cfg.render_views, replace=False))
+        targets = {"cur": {**self.images(idx, views, cfg.render_size), "index": torch.arange(len(idx))}}
         if not future:
             return targets
         slot = np.sort(rng.choice(len(self.horizons), cfg.render_horizons, replace=False))
@@ -126,7 +130,7 @@ class Demos:
         flow, static = sim.scene_flow(src(A["depth"]), A["K"][t], A["viewmat"][t], src(A["seg"]), src(A["valid"]),
                                       A["poses"][t][:, None], A["poses"][th.ravel()][:, None], stride=s)
         per_gauss = lambda x: torch.from_numpy(x.reshape(len(idx), len(slot), -1, *x.shape[4:]))  # noqa: E731
-        targets["fut"] = {**self.images(th.ravel(), cfg.render_size), "index": torch.arange(len(idx)),
+        targets["fut"] = {**self.images(th.ravel(), views, cfg.render_size), "index": torch.arange(len(idx)),
                           "slot": torch.from_numpy(slot), "horizon_valid": torch.from_numpy(ok),
                           "flow": per_gauss(flow), "flow_valid": per_gauss(src(A["valid"]) & (src(A["seg"]) >= 0)),
                           "static": per_gauss(static)}
@@ -172,7 +176,7 @@ def bench_setup(cfg, variants):
     return demos, runs
 
 
-def bench(cfg, variants, steps=8):
+def bench(cfg, variants, steps=20):
     """Median training-step time of each variant at the same batch size, interleaved in one run."""
     demos, runs = bench_setup(cfg, variants)
     rng, times = np.random.default_rng(0), {v: [] for v in variants}
@@ -327,6 +331,8 @@ def train(cfg, weights, resume=False, model_overrides=None):
     else:
         vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
         mcfg = model.ModelConfig(**{"variant": cfg.variant, "vocab": vocab, **(model_overrides or {})})
+    if not 1 <= cfg.render_views <= mcfg.n_views:
+        raise ValueError(f"render_views {cfg.render_views} must be between 1 and the {mcfg.n_views} views")
     demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
     shard = np.arange(rank, demos.n, world)                              # this rank's demo steps
     policy = model.Policy(mcfg)
@@ -408,7 +414,8 @@ def world_figure(ckpt, path, t_frac=0.4):
     demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
     size, idx = demos.arrays["rgb"].shape[2], np.array([int(t_frac * demos.n)])
     rng = np.random.default_rng(0)
-    fig_cfg = TrainConfig(**{**asdict(cfg), "render_size": size, "render_horizons": len(policy.cfg.horizons)})
+    fig_cfg = TrainConfig(**{**asdict(cfg), "render_size": size, "render_horizons": len(policy.cfg.horizons),
+                                         "render_views": policy.cfg.n_views})
     targets = demos.world_targets(idx, rng, fig_cfg, policy.cfg.has_future)
     with torch.no_grad():
         world = policy(demos.policy_batch(idx, rng, 0))["world"]
