@@ -93,7 +93,7 @@ def image_terms(jobs, w):
             raise FloatingPointError(f"the renderer produced a non-finite {name} image ({', '.join(jobs)})")
     rgb, depth, alpha = images
     l1 = (rgb - tgt["rgb"]).abs()                                        # (M, 3, S, S)
-    d_ssim = 1 - ssim(rgb, tgt["rgb"], reduce=False) if w.ssim else None  # (M, 3, S, S)
+    d_ssim = 1 - ssim(rgb, tgt["rgb"], reduce=False) if w.rgb and w.ssim else None  # (M, 3, S, S)
     terms, out, start = {}, {}, 0
     for prefix, (_, t, alpha_term) in jobs.items():
         i = slice(start, start + len(t["rgb"]))

@@ -179,6 +179,8 @@ class Block(nn.Module):
             rows, n = out
             q, x = q[rows][:, :, q.shape[2] - n:], x[rows][:, x.shape[1] - n:]  # (B', h, n, hd), (B', n, width)
             k, v, mask = k[rows], v[rows], mask[rows]
+            if q.shape[0] == 0 or q.shape[2] == 0:  # no output wanted (pi05): some attention kernels reject size 0
+                return x, kv
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)  # (B, h, Lp + L, hd)
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (B, h, L, hd)
@@ -442,8 +444,8 @@ class Policy(nn.Module):
         """Training forward: flow-matching velocity and target, and (with a head) the decoded worlds of the
         samples world_index (default all; decoding only the samples that will be rendered saves the head's cost)."""
         B = batch["rgb"].shape[0]
-        rows = torch.arange(B) if world_index is None else torch.as_tensor(world_index)
-        rows = rows.to(batch["rgb"].device)  # (R,) samples decoded by the head
+        device = batch["rgb"].device
+        rows = torch.arange(B, device=device) if world_index is None else torch.as_tensor(world_index, device=device)
         with record_function("backbone"):  # the last layer's output only where the head reads it (none: pi05)
             prefix = self.encode(batch, rows if self.head is not None else rows[:0])
         actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H_a, A)

@@ -1119,6 +1119,39 @@ def test_one_render_call_gives_each_job_its_own_terms():
     assert losses.image_terms(jobs, losses.LossWeights(rgb=0, depth=0, alpha=0)) == ({}, {})
 
 
+def test_total_loss_weights_every_term_of_the_joint_objective():
+    """eq:joint_objective: L = L_act + lambda_cur L_cur + lambda_fut L_fut, each term with its own weight; the
+    future has no alpha term; current and future images come out of the one render."""
+    g = torch.Generator().manual_seed(5)
+    N, Hn, S = 30, 4, 8
+    sc = splat.bench_scene(1, N, S)
+    world = {"means": sc["means"], "quats": sc["quats"], "scales": sc["scales"] * 3, "opacities": sc["opacities"],
+             "sh": torch.rand(1, N, 4, 3, generator=g) - 0.5}
+    delta, gate = torch.randn(1, Hn, N, 3, generator=g) * 0.01, torch.rand(1, Hn, N, generator=g)
+    world["future"] = {**{k: world[k][:, None].expand(1, Hn, *world[k].shape[1:]) for k in losses.GAUSS},
+                       "delta": delta, "gate": gate}
+    world["future"]["means"] = world["means"][:, None] + gate[..., None] * delta
+    images = lambda M: {"rgb": torch.rand(M, 3, S, S, generator=g),  # noqa: E731
+                        "depth": torch.rand(M, 1, S, S, generator=g),
+                        "valid": torch.rand(M, 1, S, S, generator=g) > 0.3,
+                        "K": sc["Ks"].expand(M, 3, 3), "viewmat": sc["viewmats"].expand(M, 4, 4)}
+    targets = {"cur": {**images(1), "index": torch.arange(1)},
+               "fut": {**images(1), "index": torch.arange(1), "slot": torch.tensor([2]),
+                       "horizon_valid": torch.ones(1, 1, dtype=torch.bool),
+                       "flow": torch.randn(1, 1, N, 3, generator=g) * 0.01,
+                       "flow_valid": torch.ones(1, 1, N, dtype=torch.bool),
+                       "static": torch.rand(1, 1, N, generator=g) > 0.5}}
+    out = {"v": torch.zeros(1, 8, 4), "u": torch.ones(1, 8, 4), "world": world}
+    w = losses.LossWeights(cur=0.5, fut=2.0, rgb=1.5, depth=0.7, alpha=0.3, reg=0.2, flow=4.0, stat=3.0)
+    loss, t, imgs = losses.total_loss(out, targets, w)
+    assert set(t) == {"act", "cur_rgb", "cur_depth", "cur_alpha", "cur_reg", "fut_rgb", "fut_depth", "fut_flow",
+                      "fut_stat"} and set(imgs) == {"cur", "fut"}
+    expect = t["act"] + 0.5 * (1.5 * t["cur_rgb"] + 0.7 * t["cur_depth"] + 0.3 * t["cur_alpha"] + 0.2 * t["cur_reg"]) \
+        + 2.0 * (1.5 * t["fut_rgb"] + 0.7 * t["fut_depth"] + 4.0 * t["fut_flow"] + 3.0 * t["fut_stat"])
+    assert abs(float(loss) - expect) < 1e-5
+    assert abs(t["fut_flow"] - float(losses.motion_terms(world, targets["fut"], w)["fut_flow"])) < 1e-7
+
+
 def test_terms_switch_off_and_nonfinite_loss_is_loud():
     out = {"v": torch.zeros(2, 8, 4), "u": torch.ones(2, 8, 4), "world": None}
     loss, terms, _ = losses.total_loss(out, {}, losses.LossWeights())

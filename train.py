@@ -58,7 +58,7 @@ class TrainConfig:
 def tiny(cfg):
     """The smoke setting: seconds on a CPU, every code path exercised."""
     return TrainConfig(**{**asdict(cfg), "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1,
-                          "render_batch": 2, "render_horizons": 2, "render_views": 2, "eval_episodes": 1,
+                          "render_batch": 2, "render_horizons": 2, "render_views": 1, "eval_episodes": 1,
                           "ckpt_every": 2, "log_every": 0.0})
 
 
@@ -311,7 +311,8 @@ def train(cfg, weights, resume=False, model_overrides=None):
     ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
     prior = load_checkpoint(ckpt_path) if resume else None
     if prior is not None:
-        cfg = TrainConfig(**{**prior["train_config"], "steps": cfg.steps, "device": cfg.device})
+        old = {"render_views": prior["model_config"]["n_views"]}            # saved before render_views existed
+        cfg = TrainConfig(**{**old, **prior["train_config"], "steps": cfg.steps, "device": cfg.device})
         weights = losses.LossWeights(**prior["loss_weights"])
     rank, world, device = distributed(torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")))
     if cfg.batch_size % world:
