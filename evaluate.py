@@ -117,18 +117,19 @@ def print_table(report):
 
 
 def compare(paths, chart=None):
-    """The main table from evaluation reports (JSON): success per condition for each variant, mean over its
-    seeds (reports), with a 95% Wilson interval over all pooled episodes, and the difference last minus first
+    """The main table from evaluation reports (JSON): success per condition for each run label (variant and
+    recipe changes, see run_label), mean over its seeds (reports), with a 95% Wilson interval over all pooled episodes, and the difference last minus first
     variant. Writes a bar chart PNG (OpenCV) when `chart` is given. Returns the table as markdown."""
     reports = [json.load(open(p)) for p in paths]
     protocol = {(r.get("level"), r.get("exec_steps")) for r in reports}
     if len(protocol) > 1:
         raise ValueError(f"reports of different protocols (level, exec_steps) {sorted(protocol)} cannot be pooled")
-    variants = list(dict.fromkeys(r.get("variant", "?") for r in reports))  # first-seen order
+    label = lambda r: r.get("run", r.get("variant", "?"))               # noqa: E731  older reports: the variant
+    variants = list(dict.fromkeys(label(r) for r in reports))           # first-seen order
     shifts = [s for s in [*sim.SHIFTS, "overall"] if all(s in r["rates"] for r in reports)]
     cell = {}
     for v in variants:
-        mine = [r for r in reports if r.get("variant", "?") == v]
+        mine = [r for r in reports if label(r) == v]
         for s in shifts:
             pooled = [x for x in shifts if x not in ("standard", "overall")] or ["standard"]  # as evaluate() pools
             eps = [e["success"] for r in mine for e in r["episodes"]
@@ -207,10 +208,21 @@ def latency(policy, pi05_ckpt):
         print(f"| {n} | {prefix_tokens(p.cfg)} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
 
 
+def run_label(ckpt):
+    """The variant, plus what the run changed of the default recipe: supervision switched off, views rendered per
+    step (checkpoints from before render_views rendered every view)."""
+    import train
+    off = "".join(f" no-{k}" for k in ("rgb", "depth", "alpha", "flow") if ckpt["loss_weights"].get(k, 1) == 0)
+    views = ckpt["train_config"].get("render_views", ckpt["model_config"]["n_views"])
+    has_head = ckpt["model_config"]["variant"] not in ("pi05", "tokens")
+    more = f" ({views} views)" if has_head and views != train.TrainConfig.render_views else ""
+    return ckpt["model_config"]["variant"] + off + more
+
+
 def report_meta(ckpt, path):
-    """What a report records of the checkpoint it evaluated (compare() groups reports by variant)."""
-    return {"variant": ckpt["model_config"]["variant"], "ckpt": path, "train_seed": ckpt["train_config"]["seed"],
-            "train_steps": ckpt["step"]}
+    """What a report records of the checkpoint it evaluated (compare() groups reports by run label)."""
+    return {"variant": ckpt["model_config"]["variant"], "run": run_label(ckpt), "ckpt": path,
+            "train_seed": ckpt["train_config"]["seed"], "train_steps": ckpt["step"]}
 
 
 def after_training(ckpt_path, episodes):

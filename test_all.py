@@ -1319,6 +1319,19 @@ def test_compare_pools_seeds_and_differences(tmp_path):
     assert evaluate.main(["--compare", str(tmp_path / "missing.json")]) == 2
 
 
+def test_run_label_names_what_a_run_changed_of_the_recipe():
+    ckpt = {"model_config": {"variant": "full", "n_views": 2}, "train_config": {"render_views": 1},
+            "loss_weights": dataclasses.asdict(losses.LossWeights())}
+    assert evaluate.run_label(ckpt) == "full"
+    ckpt["loss_weights"]["flow"] = 0.0
+    assert evaluate.run_label(ckpt) == "full no-flow"
+    del ckpt["train_config"]["render_views"]                             # saved before render_views: both views
+    assert evaluate.run_label(ckpt) == "full no-flow (2 views)"
+    pi05 = {"model_config": {"variant": "pi05", "n_views": 2}, "train_config": {},
+            "loss_weights": dataclasses.asdict(losses.LossWeights())}
+    assert evaluate.run_label(pi05) == "pi05"                            # renders nothing: views do not apply
+
+
 def test_gaussian_source_pixels_agree_between_model_and_sim(demo):
     ep, s, f = demo[0], 4, 16
     depth = ep["depth"][5][:, s // 2::s, s // 2::s]                      # (V, f, f) each Gaussian's pixel

@@ -461,7 +461,8 @@ def parse_args(argv=None):
         p.add_argument(f"--no-{term}", action="store_true", help=f"switch the {term} supervision off")
     defaults = TrainConfig()
     for name, help_ in (("steps", "optimiser steps"), ("episodes", "expert demos"), ("batch_size", "batch size"),
-                        ("seed", "training seed"), ("eval_episodes", "closed-loop episodes after training (0: none)")):
+                        ("seed", "training seed"), ("eval_episodes", "closed-loop episodes after training (0: none)"),
+                        ("render_views", "camera views rendered per step (1 or 2)")):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name), help=help_)
     p.add_argument("--out", default="", help="run folder (default runs/<variant>)")
     p.add_argument("--data-dir", default=defaults.data_dir, help="demo cache folder")
