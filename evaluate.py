@@ -117,9 +117,10 @@ def print_table(report):
 
 
 def compare(paths, chart=None):
-    """The main table from evaluation reports (JSON): success per condition for each run label (variant and
-    recipe changes, see run_label), mean over its seeds (reports), with a 95% Wilson interval over all pooled episodes, and the difference last minus first
-    variant. Writes a bar chart PNG (OpenCV) when `chart` is given. Returns the table as markdown."""
+    """The main table from evaluation reports (JSON): success per condition for each run label (the variant and
+    its recipe changes, see run_label), mean over its seeds (reports), with a 95% Wilson interval over all pooled
+    episodes, and the difference last minus first label. Writes a bar chart PNG (OpenCV) when `chart` is given.
+    Returns the table as markdown."""
     reports = [json.load(open(p)) for p in paths]
     protocol = {(r.get("level"), r.get("exec_steps")) for r in reports}
     if len(protocol) > 1:
