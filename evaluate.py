@@ -155,7 +155,7 @@ def compare(paths, chart=None):
             for j, v in enumerate(variants):
                 top = int(h + 10 - h * cell[v, s][0])
                 cv2.rectangle(img, (x0 + j * bar, top), (x0 + (j + 1) * bar - 2, h + 10), colours[j % 4], -1)
-            cv2.putText(img, s[:8], (x0, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+            cv2.putText(img, s, (x0, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
         for j, v in enumerate(variants):
             cv2.putText(img, v, (40 + 90 * j, h + 55), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours[j % 4], 1)
         for y in (0, 0.5, 1):
