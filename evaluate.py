@@ -218,8 +218,8 @@ def run_label(ckpt):
     import train
     off = "".join(f" no-{k}" for k in ("rgb", "depth", "alpha", "flow") if ckpt["loss_weights"].get(k, 1) == 0)
     views = ckpt["train_config"].get("render_views", ckpt["model_config"]["n_views"])
-    has_head = ckpt["model_config"]["variant"] not in ("pi05", "tokens")
-    more = f" ({views} views)" if has_head and views != train.TrainConfig.render_views else ""
+    renders = model.ModelConfig(**ckpt["model_config"]).has_head       # pi05 and tokens render nothing
+    more = f" ({views} views)" if renders and views != train.TrainConfig.render_views else ""
     return ckpt["model_config"]["variant"] + off + more
 
 
