@@ -1164,6 +1164,24 @@ def test_terms_switch_off_and_nonfinite_loss_is_loud():
 # ==================================================================== train.py and evaluate.py
 
 
+def test_head_gradient_is_clipped_apart_from_the_policy():
+    """A huge head gradient is clipped to the bound without shrinking the policy's (smaller) gradient."""
+    policy = make_policy(tiny_cfg("full"))
+    head = {id(p) for p in policy.head.parameters()}
+    for p in policy.parameters():
+        p.grad = torch.full_like(p, 100.0 if id(p) in head else 1e-4)
+    rest = [p.grad.clone() for p in policy.parameters() if id(p) not in head]
+    train.clip_gradients(policy, 1.0)
+    norm = lambda ps: float(torch.sqrt(sum((p.grad ** 2).sum() for p in ps)))  # noqa: E731
+    assert norm(policy.head.parameters()) == pytest.approx(1.0, rel=1e-5)
+    assert all(torch.equal(a, p.grad) for a, p in zip(rest, (p for p in policy.parameters() if id(p) not in head)))
+    big = make_policy(tiny_cfg("pi05"))
+    for p in big.parameters():
+        p.grad = torch.full_like(p, 100.0)
+    train.clip_gradients(big, 1.0)                                       # no head: one group, clipped to the bound
+    assert norm(big.parameters()) == pytest.approx(1.0, rel=1e-5)
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("run")

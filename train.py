@@ -40,7 +40,7 @@ class TrainConfig:
     lr: float = 1e-3             # AdamW peak learning rate, linear warmup then cosine decay to 10%
     warmup: int = 200
     weight_decay: float = 0.01
-    grad_clip: float = 1.0
+    grad_clip: float = 1.0       # max gradient norm, for the policy and the World Representation Head separately
     ema: float = 0.999           # decay of the weight EMA used for evaluation
     shift_pad: int = 4           # random-shift augmentation of the policy's images, pixels
     render_batch: int = 1        # samples of the batch whose worlds are decoded and rendered each step
@@ -157,9 +157,20 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
         opt.zero_grad(set_to_none=True)
         loss.backward()
     with record_function("optimizer"):
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        clip_gradients(core, cfg.grad_clip)
         opt.step()
     return loss.detach(), terms
+
+
+def clip_gradients(policy, max_norm):
+    """Clip the policy's and the training-only head's gradient norms each on its own. One global norm would let
+    the head's motion terms (L1, whose gradient does not shrink near the optimum) scale down the policy's step: a
+    trained `coupled` head's gradient norm was ~25x the policy's. The head's gradient into the backbone stays."""
+    head = list(policy.head.parameters()) if policy.head is not None else []
+    ids = {id(p) for p in head}
+    for group in ([p for p in policy.parameters() if id(p) not in ids], head):
+        if group:
+            torch.nn.utils.clip_grad_norm_(group, max_norm)
 
 
 def bench_setup(cfg, variants):
