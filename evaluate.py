@@ -213,14 +213,16 @@ def latency(policy, pi05_ckpt):
 
 
 def run_label(ckpt):
-    """The variant, plus what the run changed of the default recipe: supervision switched off, views rendered per
-    step (checkpoints from before render_views rendered every view)."""
+    """The variant, plus what the run changed of the default recipe: supervision switched off, and for variants
+    with a head the views rendered per step and one global gradient norm (train.train_config_of)."""
     import train
     off = "".join(f" no-{k}" for k in ("rgb", "depth", "alpha", "flow") if ckpt["loss_weights"].get(k, 1) == 0)
-    views = ckpt["train_config"].get("render_views", ckpt["model_config"]["n_views"])
-    renders = model.ModelConfig(**ckpt["model_config"]).has_head       # pi05 and tokens render nothing
-    more = f" ({views} views)" if renders and views != train.TrainConfig.render_views else ""
-    return ckpt["model_config"]["variant"] + off + more
+    cfg, default = train.train_config_of(ckpt), train.TrainConfig()
+    more = []
+    if model.ModelConfig(**ckpt["model_config"]).has_head:              # pi05 and tokens render and clip no head
+        more += [f"{cfg.render_views} views"] if cfg.render_views != default.render_views else []
+        more += ["global clip"] if cfg.clip_head_apart != default.clip_head_apart else []
+    return ckpt["model_config"]["variant"] + off + (f" ({', '.join(more)})" if more else "")
 
 
 def report_meta(ckpt, path):

@@ -1338,13 +1338,15 @@ def test_compare_pools_seeds_and_differences(tmp_path):
 
 
 def test_run_label_names_what_a_run_changed_of_the_recipe():
-    ckpt = {"model_config": {"variant": "full", "n_views": 2}, "train_config": {"render_views": 1},
-            "loss_weights": dataclasses.asdict(losses.LossWeights())}
+    ckpt = {"model_config": {"variant": "full", "n_views": 2}, "loss_weights": dataclasses.asdict(losses.LossWeights()),
+            "train_config": dataclasses.asdict(train.TrainConfig())}
     assert evaluate.run_label(ckpt) == "full"
     ckpt["loss_weights"]["flow"] = 0.0
     assert evaluate.run_label(ckpt) == "full no-flow"
-    del ckpt["train_config"]["render_views"]                             # saved before render_views: both views
-    assert evaluate.run_label(ckpt) == "full no-flow (2 views)"
+    ckpt["train_config"]["clip_head_apart"] = False
+    assert evaluate.run_label(ckpt) == "full no-flow (global clip)"
+    del ckpt["train_config"]["render_views"], ckpt["train_config"]["clip_head_apart"]  # older: both views, global
+    assert evaluate.run_label(ckpt) == "full no-flow (2 views, global clip)"
     pi05 = {"model_config": {"variant": "pi05", "n_views": 2}, "train_config": {},
             "loss_weights": dataclasses.asdict(losses.LossWeights())}
     assert evaluate.run_label(pi05) == "pi05"                            # renders nothing: views do not apply

@@ -13,7 +13,7 @@ import argparse
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -40,7 +40,8 @@ class TrainConfig:
     lr: float = 1e-3             # AdamW peak learning rate, linear warmup then cosine decay to 10%
     warmup: int = 200
     weight_decay: float = 0.01
-    grad_clip: float = 1.0       # max gradient norm, for the policy and the World Representation Head separately
+    grad_clip: float = 1.0       # max gradient norm
+    clip_head_apart: bool = True  # clip the World Representation Head's gradient apart from the policy's
     ema: float = 0.999           # decay of the weight EMA used for evaluation
     shift_pad: int = 4           # random-shift augmentation of the policy's images, pixels
     render_batch: int = 1        # samples of the batch whose worlds are decoded and rendered each step
@@ -157,16 +158,17 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
         opt.zero_grad(set_to_none=True)
         loss.backward()
     with record_function("optimizer"):
-        clip_gradients(core, cfg.grad_clip)
+        clip_gradients(core, cfg.grad_clip, cfg.clip_head_apart)
         opt.step()
     return loss.detach(), terms
 
 
-def clip_gradients(policy, max_norm):
-    """Clip the policy's and the training-only head's gradient norms each on its own. One global norm would let
-    the head's motion terms (L1, whose gradient does not shrink near the optimum) scale down the policy's step: a
-    trained `coupled` head's gradient norm was ~25x the policy's. The head's gradient into the backbone stays."""
-    head = list(policy.head.parameters()) if policy.head is not None else []
+def clip_gradients(policy, max_norm, head_apart=True):
+    """Clip the policy's and the training-only head's gradient norms each on its own (head_apart), or both as one.
+    One global norm lets the head's motion terms (L1, whose gradient does not shrink near the optimum) scale down
+    the policy's step: a trained `coupled` head's gradient norm was ~25x the policy's. The head's gradient into
+    the backbone counts with the policy either way."""
+    head = list(policy.head.parameters()) if policy.head is not None and head_apart else []
     ids = {id(p) for p in head}
     for group in ([p for p in policy.parameters() if id(p) not in ids], head):
         if group:
@@ -254,6 +256,13 @@ def save_checkpoint(path, **ckpt):
     os.replace(tmp, path)
 
 
+def train_config_of(ckpt):
+    """The TrainConfig a checkpoint was trained with. Fields that older checkpoints lack get the value those runs
+    used: every view rendered each step, one global gradient norm."""
+    old = {"render_views": ckpt["model_config"]["n_views"], "clip_head_apart": False}
+    return TrainConfig(**{**old, **ckpt["train_config"]})
+
+
 def load_checkpoint(path, map_location="cpu"):
     """The checkpoint dict, or a clear error for a missing, corrupt or foreign file."""
     if not os.path.exists(path):
@@ -322,8 +331,7 @@ def train(cfg, weights, resume=False, model_overrides=None):
     ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
     prior = load_checkpoint(ckpt_path) if resume else None
     if prior is not None:
-        old = {"render_views": prior["model_config"]["n_views"]}            # saved before render_views existed
-        cfg = TrainConfig(**{**old, **prior["train_config"], "steps": cfg.steps, "device": cfg.device})
+        cfg = replace(train_config_of(prior), steps=cfg.steps, device=cfg.device)
         weights = losses.LossWeights(**prior["loss_weights"])
     rank, world, device = distributed(torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")))
     if cfg.batch_size % world:
@@ -419,7 +427,7 @@ def world_figure(ckpt, path, t_frac=0.4):
     """The paper's qualitative figure: ground truth, Current Reconstruction and Future Prediction, RGB and depth,
     both views, for one demo step; written as a PNG. Needs a checkpoint whose policy has the head."""
     import cv2
-    cfg, policy = TrainConfig(**ckpt["train_config"]), build_policy(ckpt).eval()
+    cfg, policy = train_config_of(ckpt), build_policy(ckpt).eval()
     if not policy.cfg.has_head:
         raise ValueError(f"variant {policy.cfg.variant!r} has no World Representation Head to visualise")
     files = sim.collect(1, seed=cfg.data_seed, out_dir=cfg.data_dir, verbose=False)
@@ -475,6 +483,7 @@ def parse_args(argv=None):
                         ("seed", "training seed"), ("eval_episodes", "closed-loop episodes after training (0: none)"),
                         ("render_views", "camera views rendered per step (1 or 2)")):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name), help=help_)
+    p.add_argument("--global-clip", action="store_true", help="clip the head's and the policy's gradients as one")
     p.add_argument("--out", default="", help="run folder (default runs/<variant>)")
     p.add_argument("--data-dir", default=defaults.data_dir, help="demo cache folder")
     p.add_argument("--device", default="", help="cpu or cuda (default: cuda when present)")
@@ -488,7 +497,8 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
-    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)})
+    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)},
+                      clip_head_apart=not args.global_clip)
     if args.bench:
         bench(cfg, model.VARIANTS)
         return
