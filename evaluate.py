@@ -149,17 +149,19 @@ def compare(paths, chart=None):
     if chart:
         import cv2
         bar, gap, h = 20, 24, 200
-        colours = [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170), (40, 40, 200), (120, 120, 120)]
+        colours = [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170), (40, 40, 200), (120, 120, 120),
+                   (30, 180, 200), (140, 90, 20)]  # BGR
         img = np.full((h + 70, 40 + len(shifts) * (len(variants) * bar + gap), 3), 255, np.uint8)
         for i, s in enumerate(shifts):
             x0 = 40 + i * (len(variants) * bar + gap)
             for j, v in enumerate(variants):
                 top = int(h + 10 - h * cell[v, s][0])
-                cv2.rectangle(img, (x0 + j * bar, top), (x0 + (j + 1) * bar - 2, h + 10), colours[j % 6], -1)
+                c = colours[j % len(colours)]
+                cv2.rectangle(img, (x0 + j * bar, top), (x0 + (j + 1) * bar - 2, h + 10), c, -1)
             cv2.putText(img, s, (x0, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
         x = 40
         for j, v in enumerate(variants):                                 # legend, one label after the other
-            cv2.putText(img, v, (x, h + 55), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours[j % 6], 1)
+            cv2.putText(img, v, (x, h + 55), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours[j % len(colours)], 1)
             x += cv2.getTextSize(v, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 30
         for y in (0, 0.5, 1):
             cv2.putText(img, f"{int(100 * y)}", (4, int(h + 14 - h * y)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
