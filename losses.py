@@ -139,13 +139,15 @@ def future_views(world, tgt):
 def motion_terms(world, tgt, w):
     """L_flow and L_stat of L_fut (eq:future_objective) for residual futures: m * delta_mu of every Gaussian
     against the exact 3D flow of its source pixel, "flow" (R,Hr,N,3), where "flow_valid" (R,Hr,N); and |m delta_mu|
-    where "static" says nothing moved."""
+    where "static" says nothing moved. L_stat is static consistency, so it comes with the motion gate: a future
+    without a gate (`coupled`, m = 1) has L_flow only."""
     fut, terms = world["future"], {}
-    motion = (fut["gate"][..., None] * fut["delta"])[tgt["index"]][:, tgt["slot"]]  # (R, Hr, N, 3) m * delta_mu
+    motion = fut["delta"] if fut["gate"] is None else fut["gate"][..., None] * fut["delta"]  # (B, Hn, N, 3)
+    motion = motion[tgt["index"]][:, tgt["slot"]]                        # (R, Hr, N, 3) m * delta_mu
     ok = tgt["flow_valid"] & tgt["horizon_valid"][..., None]
     if w.flow:
         terms["fut_flow"] = masked_mean((motion - tgt["flow"]).abs().sum(-1), ok)
-    if w.stat:
+    if w.stat and fut["gate"] is not None:
         terms["fut_stat"] = masked_mean(motion.abs().sum(-1), ok & tgt["static"])
     return terms
 

@@ -87,6 +87,8 @@ class ModelConfig:
 
     @property
     def gating(self):
+        """Static-dynamic factorization: the motion gate m and, in losses.py, L_stat. Only `full` has it; `coupled`
+        is the residual future with neither (m = 1)."""
         return self.variant == "full"
 
 
@@ -362,9 +364,10 @@ class WorldHead(nn.Module):
         feat = self.field_proj(field.permute(0, 1, 3, 4, 2).reshape(B, 1, -1, cfg.field_dim))  # (B, 1, N, C) F^G_i
         out = self.delta(feat + cond[:, :, None])  # (B, Hn, N, 3 + gating)
         delta = out[..., :3]  # (B, Hn, N, 3) metres, eq:future_residual
-        gate = torch.sigmoid(out[..., 3]) if cfg.gating else torch.ones_like(out[..., 0])  # (B, Hn, N) m in [0,1]
+        gate = torch.sigmoid(out[..., 3]) if cfg.gating else None  # (B, Hn, N) m in [0,1]; None: m = 1
+        motion = delta if gate is None else gate[..., None] * delta  # (B, Hn, N, 3) m * delta_mu
         keep = lambda x: x[:, None].expand(B, Hn, *x.shape[1:])  # (B, Hn, N, ...) inherited, eq:future_world
-        world["future"] = {"means": world["means"][:, None] + gate[..., None] * delta,  # eq:future_center
+        world["future"] = {"means": world["means"][:, None] + motion,  # eq:future_center
                            "quats": keep(world["quats"]), "scales": keep(world["scales"]),
                            "opacities": keep(world["opacities"]), "sh": keep(world["sh"]),
                            "delta": delta, "gate": gate}

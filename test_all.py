@@ -746,12 +746,13 @@ def test_shapes_every_variant(variant):
         assert fut["delta"] is None and fut["gate"] is None
         assert not torch.allclose(fut["scales"][:, 0], w["scales"])  # its own Gaussians, not inherited
         return
-    assert fut["delta"].shape == (B, Hn, N, 3) and fut["gate"].shape == (B, Hn, N)
+    assert fut["delta"].shape == (B, Hn, N, 3)
     gate = fut["gate"]
-    if variant == "coupled":
-        assert torch.equal(gate, torch.ones_like(gate))
+    if variant == "coupled":                                             # no gate: m = 1
+        assert gate is None
+        gate = torch.ones(B, Hn, N)
     else:
-        assert bool((gate > 0).all() and (gate < 1).all()) and gate.std() > 0
+        assert gate.shape == (B, Hn, N) and bool((gate > 0).all() and (gate < 1).all()) and gate.std() > 0
     assert torch.allclose(fut["means"], w["means"][:, None] + gate[..., None] * fut["delta"])  # eq:future_center
     assert not torch.allclose(fut["means"][:, 0], w["means"])
     for k in ("quats", "scales", "opacities", "sh"):  # eq:future_world: inherited
@@ -1093,6 +1094,10 @@ def test_flow_and_static_terms_zero_for_perfect_prediction():
     stat_motion = (motion[0, 1].abs().sum(-1))[static[0, 1]]
     expect = float(stat_motion.mean()) if len(stat_motion) else 0.0
     assert abs(float(terms["fut_stat"]) - expect) < 1e-7
+    world["future"]["gate"] = None                                       # coupled: m = 1 and no static consistency
+    tgt["flow"] = delta[:, [1, 3]]
+    terms = losses.motion_terms(world, tgt, w)
+    assert set(terms) == {"fut_flow"} and float(terms["fut_flow"]) == 0
 
 
 def test_one_render_call_gives_each_job_its_own_terms():
