@@ -32,7 +32,7 @@ class LossWeights:
     reg: float = 0.1       # lambda_reg, penalty on Gaussian scales above reg_scale (keeps splats local)
     reg_scale: float = 0.05  # metres
     flow: float = 10.0     # lambda_flow, L1 in metres between m * delta_mu and the exact 3D flow (flows are cm)
-    stat: float = 10.0     # lambda_stat, |m * delta_mu| on pixels whose body did not move
+    stat: float = 10.0     # lambda_stat, |m * delta_mu| on pixels whose body did not move (gated futures only)
 
 
 def gaussian_window(size=11, sigma=1.5):

@@ -1178,8 +1178,20 @@ def test_head_gradient_is_clipped_apart_from_the_policy():
     rest = [p.grad.clone() for p in policy.parameters() if id(p) not in head]
     train.clip_gradients(policy, 1.0)
     norm = lambda ps: float(torch.sqrt(sum((p.grad ** 2).sum() for p in ps)))  # noqa: E731
+    others = lambda: [p for p in policy.parameters() if id(p) not in head]  # noqa: E731
     assert norm(policy.head.parameters()) == pytest.approx(1.0, rel=1e-5)
-    assert all(torch.equal(a, p.grad) for a, p in zip(rest, (p for p in policy.parameters() if id(p) not in head)))
+    assert all(torch.equal(a, p.grad) for a, p in zip(rest, others()))
+    for p in policy.parameters():                                        # both groups large: each clipped to 1
+        p.grad = torch.full_like(p, 100.0)
+    train.clip_gradients(policy, 1.0)
+    assert norm(policy.head.parameters()) == pytest.approx(1.0, rel=1e-5)
+    assert norm(others()) == pytest.approx(1.0, rel=1e-5)
+    for p in policy.parameters():                                        # --global-clip: one norm over both
+        p.grad = torch.full_like(p, 100.0 if id(p) in head else 1e-4)
+    train.clip_gradients(policy, 1.0, head_apart=False)
+    assert norm(policy.parameters()) == pytest.approx(1.0, rel=1e-5) and norm(others()) < 1e-5
+    assert not train.train_config(train.parse_args(["--global-clip"])).clip_head_apart
+    assert train.train_config(train.parse_args([])).clip_head_apart
     big = make_policy(tiny_cfg("pi05"))
     for p in big.parameters():
         p.grad = torch.full_like(p, 100.0)
@@ -1229,6 +1241,19 @@ def test_resume_continues_exactly(tiny_run, tmp_path):
     assert a["step"] == b["step"] == 4
     for k in a["model"]:
         assert torch.allclose(a["model"][k], b["model"][k], atol=1e-6), k
+
+
+def test_coupled_trains_without_static_consistency_and_refuses_the_earlier_definition(tiny_run, tmp_path):
+    data, _ = tiny_run
+    cfg = train.tiny(train.TrainConfig(variant="coupled", data_dir=data, out=str(tmp_path / "c"), steps=1))
+    path, _ = train.train(cfg, losses.LossWeights(), model_overrides=train.TINY_MODEL)
+    ckpt = train.load_checkpoint(path)
+    assert ckpt["loss_weights"]["stat"] == 0 and evaluate.run_label(ckpt) == "coupled"
+    ckpt["loss_weights"]["stat"] = 10.0                                  # as the earlier `coupled` saved it
+    assert evaluate.run_label(ckpt) == "coupled with L_stat"
+    train.save_checkpoint(path, **{k: v for k, v in ckpt.items() if k != "format"})
+    with pytest.raises(ValueError, match="earlier definition"):
+        train.train(train.TrainConfig(**{**cfg.__dict__, "steps": 2}), losses.LossWeights(), resume=True)
 
 
 def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypatch):

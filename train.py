@@ -41,7 +41,7 @@ class TrainConfig:
     warmup: int = 200
     weight_decay: float = 0.01
     grad_clip: float = 1.0       # max gradient norm
-    clip_head_apart: bool = True  # clip the World Representation Head's gradient apart from the policy's
+    clip_head_apart: bool = True  # the World Representation Head's gradient is clipped apart from the policy's
     ema: float = 0.999           # decay of the weight EMA used for evaluation
     shift_pad: int = 4           # random-shift augmentation of the policy's images, pixels
     render_batch: int = 1        # samples of the batch whose worlds are decoded and rendered each step
@@ -166,8 +166,8 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
 def clip_gradients(policy, max_norm, head_apart=True):
     """Clip the policy's and the training-only head's gradient norms each on its own (head_apart), or both as one.
     One global norm lets the head's motion terms (L1, whose gradient does not shrink near the optimum) scale down
-    the policy's step: a trained `coupled` head's gradient norm was ~25x the policy's. The head's gradient into
-    the backbone counts with the policy either way."""
+    the policy's step: a trained `coupled with L_stat` head's gradient norm was ~25x the policy's. The head's
+    gradient into the backbone counts with the policy either way."""
     head = list(policy.head.parameters()) if policy.head is not None and head_apart else []
     ids = {id(p) for p in head}
     for group in ([p for p in policy.parameters() if id(p) not in ids], head):
@@ -298,6 +298,11 @@ def lr_at(step, cfg):
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
+def train_config(args):
+    return TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)},
+                       clip_head_apart=not args.global_clip)
+
+
 def loss_weights(args):
     w = losses.LossWeights()
     for term in ("rgb", "depth", "alpha", "flow"):
@@ -333,6 +338,9 @@ def train(cfg, weights, resume=False, model_overrides=None):
     if prior is not None:
         cfg = replace(train_config_of(prior), steps=cfg.steps, device=cfg.device)
         weights = losses.LossWeights(**prior["loss_weights"])
+        if prior["model_config"]["variant"] == "coupled" and weights.stat:
+            raise ValueError(f"{ckpt_path} is a `coupled` run of the earlier definition, which kept L_stat; this "
+                             f"code's `coupled` has no static consistency. Retrain: python train.py --variant coupled")
     rank, world, device = distributed(torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")))
     if cfg.batch_size % world:
         raise ValueError(f"batch_size {cfg.batch_size} must be divisible by the {world} processes")
@@ -351,6 +359,8 @@ def train(cfg, weights, resume=False, model_overrides=None):
     else:
         vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
         mcfg = model.ModelConfig(**{"variant": cfg.variant, "vocab": vocab, **(model_overrides or {})})
+    if mcfg.variant == "coupled":                                        # no static consistency: the checkpoint
+        weights = replace(weights, stat=0.0)                             # records L_stat as off
     if not 1 <= cfg.render_views <= mcfg.n_views:
         raise ValueError(f"render_views {cfg.render_views} must be between 1 and the {mcfg.n_views} views")
     demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
@@ -497,8 +507,7 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
-    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)},
-                      clip_head_apart=not args.global_clip)
+    cfg = train_config(args)
     if args.bench:
         bench(cfg, model.VARIANTS)
         return
