@@ -142,8 +142,7 @@ def motion_terms(world, tgt, w):
     where "static" says nothing moved. L_stat is static consistency, so it comes with the motion gate: a future
     without a gate (`coupled`, m = 1) has L_flow only."""
     fut, terms = world["future"], {}
-    motion = fut["delta"] if fut["gate"] is None else fut["gate"][..., None] * fut["delta"]  # (B, Hn, N, 3)
-    motion = motion[tgt["index"]][:, tgt["slot"]]                        # (R, Hr, N, 3) m * delta_mu
+    motion = fut["motion"][tgt["index"]][:, tgt["slot"]]                 # (R, Hr, N, 3) m * delta_mu
     ok = tgt["flow_valid"] & tgt["horizon_valid"][..., None]
     if w.flow:
         terms["fut_flow"] = masked_mean((motion - tgt["flow"]).abs().sum(-1), ok)

@@ -359,7 +359,7 @@ class WorldHead(nn.Module):
             rep = lambda x: x[:, None].expand(B, Hn, *x.shape[1:]).flatten(0, 1)  # (B*Hn, ...)
             fut = self.future(field_h.flatten(0, 1), rep(img), rep(K), rep(viewmat))
             fut = {k: v.unflatten(0, (B, Hn)) for k, v in fut.items() if k != "depth"}  # (B, Hn, N, ...)
-            world["future"] = {**fut, "delta": None, "gate": None}
+            world["future"] = {**fut, "delta": None, "gate": None, "motion": None}
             return world
         feat = self.field_proj(field.permute(0, 1, 3, 4, 2).reshape(B, 1, -1, cfg.field_dim))  # (B, 1, N, C) F^G_i
         out = self.delta(feat + cond[:, :, None])  # (B, Hn, N, 3 + gating)
@@ -370,7 +370,7 @@ class WorldHead(nn.Module):
         world["future"] = {"means": world["means"][:, None] + motion,  # eq:future_center
                            "quats": keep(world["quats"]), "scales": keep(world["scales"]),
                            "opacities": keep(world["opacities"]), "sh": keep(world["sh"]),
-                           "delta": delta, "gate": gate}
+                           "delta": delta, "gate": gate, "motion": motion}
         return world
 
 

@@ -1067,7 +1067,7 @@ def fake_world(B=2, N=6, Hn=4, seed=0):
     g = torch.Generator().manual_seed(seed)
     delta = torch.randn(B, Hn, N, 3, generator=g) * 0.01
     gate = torch.rand(B, Hn, N, generator=g)
-    return {"future": {"delta": delta, "gate": gate}}, delta, gate
+    return {"future": {"delta": delta, "gate": gate, "motion": gate[..., None] * delta}}, delta, gate
 
 
 def test_flow_and_static_terms_zero_for_perfect_prediction():
@@ -1094,7 +1094,7 @@ def test_flow_and_static_terms_zero_for_perfect_prediction():
     stat_motion = (motion[0, 1].abs().sum(-1))[static[0, 1]]
     expect = float(stat_motion.mean()) if len(stat_motion) else 0.0
     assert abs(float(terms["fut_stat"]) - expect) < 1e-7
-    world["future"]["gate"] = None                                       # coupled: m = 1 and no static consistency
+    world["future"].update(gate=None, motion=delta)                      # coupled: m = 1 and no static consistency
     tgt["flow"] = delta[:, [1, 3]]
     terms = losses.motion_terms(world, tgt, w)
     assert set(terms) == {"fut_flow"} and float(terms["fut_flow"]) == 0
@@ -1134,7 +1134,7 @@ def test_total_loss_weights_every_term_of_the_joint_objective():
              "sh": torch.rand(1, N, 4, 3, generator=g) - 0.5}
     delta, gate = torch.randn(1, Hn, N, 3, generator=g) * 0.01, torch.rand(1, Hn, N, generator=g)
     world["future"] = {**{k: world[k][:, None].expand(1, Hn, *world[k].shape[1:]) for k in losses.GAUSS},
-                       "delta": delta, "gate": gate}
+                       "delta": delta, "gate": gate, "motion": gate[..., None] * delta}
     world["future"]["means"] = world["means"][:, None] + gate[..., None] * delta
     images = lambda M: {"rgb": torch.rand(M, 3, S, S, generator=g),  # noqa: E731
                         "depth": torch.rand(M, 1, S, S, generator=g),
