@@ -150,7 +150,7 @@ def compare(paths, chart=None):
         import cv2
         bar, gap, h = 20, 24, 200
         colours = [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170), (40, 40, 200), (120, 120, 120),
-                   (30, 180, 200), (140, 90, 20)]  # BGR
+                   (30, 180, 200), (140, 90, 20), (160, 160, 0), (40, 70, 140), (190, 100, 220), (0, 0, 0)]  # BGR
         img = np.full((h + 70, 40 + len(shifts) * (len(variants) * bar + gap), 3), 255, np.uint8)
         for i, s in enumerate(shifts):
             x0 = 40 + i * (len(variants) * bar + gap)
