@@ -219,8 +219,8 @@ def run_label(ckpt):
     with a head the views rendered per step and one global gradient norm (train.train_config_of)."""
     import train
     off = "".join(f" no-{k}" for k in ("rgb", "depth", "alpha", "flow") if ckpt["loss_weights"].get(k, 1) == 0)
-    if ckpt["model_config"]["variant"] == "coupled" and ckpt["loss_weights"].get("stat", 0):
-        off += " with L_stat"                                            # the earlier `coupled` (train.train)
+    if train.kept_static_consistency(ckpt):                             # the earlier `coupled`
+        off += " with L_stat"
     cfg, default = train.train_config_of(ckpt), train.TrainConfig()
     more = []
     if model.ModelConfig(**ckpt["model_config"]).has_head:              # pi05 and tokens render and clip no head

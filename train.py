@@ -263,6 +263,11 @@ def train_config_of(ckpt):
     return TrainConfig(**{**old, **ckpt["train_config"]})
 
 
+def kept_static_consistency(ckpt):
+    """A `coupled` checkpoint of the earlier definition, which trained with L_stat; `coupled` records it as 0."""
+    return ckpt["model_config"]["variant"] == "coupled" and bool(ckpt["loss_weights"].get("stat", 0))
+
+
 def load_checkpoint(path, map_location="cpu"):
     """The checkpoint dict, or a clear error for a missing, corrupt or foreign file."""
     if not os.path.exists(path):
@@ -338,7 +343,7 @@ def train(cfg, weights, resume=False, model_overrides=None):
     if prior is not None:
         cfg = replace(train_config_of(prior), steps=cfg.steps, device=cfg.device)
         weights = losses.LossWeights(**prior["loss_weights"])
-        if prior["model_config"]["variant"] == "coupled" and weights.stat:
+        if kept_static_consistency(prior):
             raise ValueError(f"{ckpt_path} is a `coupled` run of the earlier definition, which kept L_stat; this "
                              f"code's `coupled` has no static consistency. Retrain: python train.py --variant coupled")
     rank, world, device = distributed(torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")))
