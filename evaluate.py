@@ -2,7 +2,7 @@
 
     python evaluate.py --shift layout            # 50 episodes, success rate with a 95% Wilson interval
     python evaluate.py --shift all               # standard + the seven shifts, a table like the paper's
-    python evaluate.py --visualize               # decoded-world figure (needs the head: training checkpoint)
+    python evaluate.py --visualize               # decoded-world figure (variants with a head)
     python evaluate.py --latency                 # one action chunk, deployed policy vs a pi05 policy
 
 The policy is deployed first (policy.deploy(): no World Representation Head, no renderer). It predicts an
@@ -19,10 +19,12 @@ import time
 import numpy as np
 import torch
 
+import losses
 import model
 import sim
 
-EVAL_SEED = 1_000_000
+EVAL_SEED = 1_000_000  # test seeds, for final tables; every recipe and calibration choice uses VAL_SEED
+VAL_SEED = 2_000_000
 EXEC_STEPS = 2  # actions run per chunk; chosen on validation seeds 2,000,000+ (1: 97%, 2: 93%, 4: 87%, 8: 50% of 30)
 
 
@@ -125,12 +127,11 @@ def compare(paths, chart=None):
     protocol = {(r.get("level"), r.get("exec_steps")) for r in reports}
     if len(protocol) > 1:
         raise ValueError(f"reports of different protocols (level, exec_steps) {sorted(protocol)} cannot be pooled")
-    label = lambda r: r.get("run", r.get("variant", "?"))               # noqa: E731  older reports: the variant
-    variants = list(dict.fromkeys(label(r) for r in reports))           # first-seen order
+    variants = list(dict.fromkeys(r["run"] for r in reports))           # first-seen order
     shifts = [s for s in [*sim.SHIFTS, "overall"] if all(s in r["rates"] for r in reports)]
     cell = {}
     for v in variants:
-        mine = [r for r in reports if label(r) == v]
+        mine = [r for r in reports if r["run"] == v]
         for s in shifts:
             pooled = [x for x in shifts if x not in ("standard", "overall")] or ["standard"]  # as evaluate() pools
             eps = [e["success"] for r in mine for e in r["episodes"]
@@ -194,9 +195,8 @@ def prefix_tokens(cfg):
 
 
 def latency(policy, pi05_ckpt):
-    import train
     if os.path.exists(pi05_ckpt):
-        base, name = train.build_policy(train.load_checkpoint(pi05_ckpt)).deploy(), f"pi05 ({pi05_ckpt})"
+        base, name = model.Policy.from_checkpoint(model.load_checkpoint(pi05_ckpt)).deploy(), f"pi05 ({pi05_ckpt})"
     else:
         base = model.Policy(model.ModelConfig(**{**policy.cfg.__dict__, "variant": "pi05"})).deploy()
         name = "pi05 (same size, untrained)"
@@ -214,39 +214,72 @@ def latency(policy, pi05_ckpt):
         print(f"| {n} | {prefix_tokens(p.cfg)} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
 
 
-def run_label(ckpt):
-    """The variant, plus what the run changed of the default recipe: supervision switched off, and for variants
-    with a head the views rendered per step and one global gradient norm (train.train_config_of)."""
-    import train
-    off = "".join(f" no-{k}" for k in ("rgb", "depth", "alpha", "flow") if ckpt["loss_weights"].get(k, 1) == 0)
-    if train.kept_static_consistency(ckpt):                             # the earlier `coupled`
-        off += " with L_stat"
-    cfg, default = train.train_config_of(ckpt), train.TrainConfig()
-    more = []
-    if model.ModelConfig(**ckpt["model_config"]).has_head:              # pi05 and tokens render and clip no head
-        more += [f"{cfg.render_views} views"] if cfg.render_views != default.render_views else []
-        more += ["global clip"] if cfg.clip_head_apart != default.clip_head_apart else []
-    return ckpt["model_config"]["variant"] + off + (f" ({', '.join(more)})" if more else "")
-
-
 def report_meta(ckpt, path):
-    """What a report records of the checkpoint it evaluated (compare() groups reports by run label)."""
-    return {"variant": ckpt["model_config"]["variant"], "run": run_label(ckpt), "ckpt": path,
+    """What a report records of the checkpoint it evaluated; compare() groups reports by "run", the variant plus
+    what the run changed of the default recipe (train.run_label)."""
+    return {"variant": ckpt["model_config"]["variant"], "run": ckpt["run"], "ckpt": path,
             "train_seed": ckpt["train_config"]["seed"], "train_steps": ckpt["step"]}
 
 
+def world_figure(policy, path, seed=VAL_SEED, t=20):
+    """The paper's qualitative figure: ground truth, Current Reconstruction and Future Prediction, RGB and depth,
+    both views, at step t of an expert episode of a validation seed; written as a PNG. policy: with its head."""
+    import cv2
+    if policy.head is None:
+        raise ValueError(f"variant {policy.cfg.variant!r} has no World Representation Head to visualise")
+    cfg, env = policy.cfg, sim.PickPlaceEnv(image_size=policy.cfg.image_size)
+    frames = [env.reset(seed=seed)[0]]
+    while len(frames) <= t + max(cfg.horizons):
+        frames.append(env.step(env.expert_action())[0])
+    cams = lambda o: {"rgb": torch.from_numpy(o["rgb"]).permute(0, 3, 1, 2).float() / 255,  # noqa: E731
+                      "K": torch.from_numpy(o["K"]), "viewmat": torch.from_numpy(o["viewmat"])}
+    batch = obs_to_batch(frames[t], "cpu")
+    policy = policy.eval()
+    with torch.no_grad():
+        world = policy.decode_world(policy.encode(batch), batch, torch.arange(1))
+        columns = [("ground truth t", frames[t]), ("current recon.", losses.render(
+            losses.per_view(world, cfg.n_views), cams(frames[t])))]
+        if cfg.has_future:
+            slot, h = len(cfg.horizons) - 1, cfg.horizons[-1]
+            future = {k: world["future"][k][:, slot] for k in losses.GAUSS}
+            columns += [(f"ground truth t+{h}", frames[t + h]), (f"future pred. t+{h}", losses.render(
+                losses.per_view(future, cfg.n_views), cams(frames[t + h])))]
+    gt = frames[t]["depth"][frames[t]["valid"]]
+    lo, hi = float(gt.min()), float(gt.max())
+    tiles = []
+    for name, im in columns:
+        if isinstance(im, dict):                                         # an observation: the ground truth
+            rgb, depth, valid = im["rgb"], im["depth"], im["valid"]
+        else:                                                            # a render: (rgb, depth, alpha)
+            rgb = (im[0].permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).astype(np.uint8)
+            depth, valid = im[1][:, 0].numpy(), im[2][:, 0].numpy() > 0.5
+        rows = []
+        for v in range(cfg.n_views):
+            d = ((depth[v] - lo) / max(hi - lo, 1e-6)).clip(0, 1)
+            dimg = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+            dimg[~valid[v]] = 0
+            rows += [np.ascontiguousarray(rgb[v][..., ::-1]), dimg]
+        col = cv2.resize(np.concatenate(rows, 0), None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+        label = np.full((24, col.shape[1], 3), 255, np.uint8)
+        cv2.putText(label, name, (4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+        tiles.append(np.concatenate([label, col], 0))
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    if not cv2.imwrite(path, np.concatenate(tiles, 1)):
+        raise RuntimeError(f"OpenCV could not write the figure {path}")
+    return path
+
+
 def after_training(ckpt_path, episodes):
-    """What train.py runs at the end: a short standard evaluation (none for episodes=0) and the decoded-world
-    figure."""
-    import train
-    ckpt = train.load_checkpoint(ckpt_path)
+    """What train.py runs at the end: a short standard evaluation (none for episodes=0) and, for variants with a
+    head, the decoded-world figure."""
+    ckpt = model.load_checkpoint(ckpt_path)
+    policy = model.Policy.from_checkpoint(ckpt)
     if episodes > 0:
         out_dir = os.path.join(os.path.dirname(ckpt_path), "eval")
-        policy = train.build_policy(ckpt).deploy()
-        print_table(evaluate(policy, ["standard"], episodes, EVAL_SEED, 3, EXEC_STEPS, out_dir, videos=1,
+        print_table(evaluate(policy.deploy(), ["standard"], episodes, EVAL_SEED, 3, EXEC_STEPS, out_dir, videos=1,
                              meta=report_meta(ckpt, ckpt_path)))
-    if ckpt["model_config"]["variant"] not in ("pi05", "tokens"):
-        print("figure:", train.world_figure(ckpt, os.path.join(os.path.dirname(ckpt_path), "world.png")))
+    if policy.head is not None:
+        print("figure:", world_figure(policy, os.path.join(os.path.dirname(ckpt_path), "world.png")))
 
 
 def main(argv=None):
@@ -284,16 +317,17 @@ def main(argv=None):
     if args.exec_steps < 1:
         p.error(f"--exec-steps must be at least 1, got {args.exec_steps}")
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
-    import train
     try:
-        ckpt = train.load_checkpoint(args.ckpt)
-        policy = train.build_policy(ckpt)
+        ckpt = model.load_checkpoint(args.ckpt)
+        policy = model.Policy.from_checkpoint(ckpt)
+        if args.exec_steps > policy.cfg.chunk:
+            raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk length), got {args.exec_steps}")
+        if args.visualize:
+            print("figure:", world_figure(policy, os.path.join(os.path.dirname(args.ckpt), "world.png")))
+            return 0
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.visualize:
-        print("figure:", train.world_figure(ckpt, os.path.join(os.path.dirname(args.ckpt), "world.png")))
-        return 0
     policy = policy.deploy().to(args.device)
     if args.latency:
         latency(policy, args.pi05_ckpt)

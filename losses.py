@@ -1,15 +1,15 @@
 """The joint objective of GaussianDream++: L = L_act + lambda_cur L_cur + lambda_fut L_fut (eq:joint_objective).
 
   L_act  flow-matching velocity MSE of the Action Expert (pi0 / pi0.5).
-  L_cur  Current World G_t rendered with the cameras of t against the observation at t (eq:current_objective):
-         RGB (L1 + D-SSIM), metric depth and alpha on valid pixels only, and a scale regulariser.
-  L_fut  every Future World G_{t+h} rendered with the cameras of t+h against the observation at t+h, plus the 3D
-         flow of each Gaussian against the exact flow of its source pixel and static consistency (eq:future_objective).
+  L_cur  the Current World G_t rendered with the cameras of t against the observation at t (eq:current_objective):
+         RGB (L1 + D-SSIM), metric depth and alpha on valid pixels, and a scale regulariser.
+  L_fut  each Future World G_{t+h} rendered with the cameras of t+h against the observation at t+h (RGB, depth),
+         the 3D flow of each Gaussian against the exact flow of its source pixel (L_flow) and, for gated futures,
+         static consistency (L_stat) (eq:future_objective).
 
-A pixel without a surface (valid = False) is excluded from depth and alpha: missing depth is never read as
-"far" or "transparent". Every weight lives in LossWeights; a weight of 0 switches its term off (the
-supervision ablations) and skips computing that term (the render itself still runs while any image term is on).
-The current and future images of a step go through one splat.rasterize call; nothing here knows about MuJoCo.
+A pixel without a surface (valid = False) is excluded from depth and alpha: missing depth is never read as "far"
+or "transparent". Every term is computed and logged; its weight in LossWeights decides what it adds to the
+gradient (0 switches it off, the supervision ablations). Nothing here knows about MuJoCo.
 """
 import math
 from dataclasses import dataclass
@@ -23,16 +23,26 @@ import splat
 
 @dataclass
 class LossWeights:
-    cur: float = 1.0       # lambda_cur, the Current World objective
-    fut: float = 1.0       # lambda_fut, the Future World objective
+    cur: float = 1.0       # lambda_cur, weight of the Current World objective L_cur
+    fut: float = 1.0       # lambda_fut, weight of the Future World objective L_fut
     rgb: float = 1.0       # lambda_rgb, L1 + D-SSIM photometric term (current and future)
     ssim: float = 0.2      # share of (1 - SSIM) inside L_rgb, as in 3DGS
     depth: float = 1.0     # lambda_depth, L1 metric depth in metres on valid pixels (current and future)
     alpha: float = 0.5     # lambda_alpha, coverage: valid pixels must be opaque (current only, as in the paper)
     reg: float = 0.1       # lambda_reg, penalty on Gaussian scales above reg_scale (keeps splats local)
-    reg_scale: float = 0.05  # metres
+    reg_scale: float = 0.05  # metres, the scale above which lambda_reg penalises
     flow: float = 10.0     # lambda_flow, L1 in metres between m * delta_mu and the exact 3D flow (flows are cm)
     stat: float = 10.0     # lambda_stat, |m * delta_mu| on pixels whose body did not move (gated futures only)
+
+    def __post_init__(self):
+        for name, value in vars(self).items():
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"lambda_{name} must be a finite number >= 0, got {value}")
+        if self.ssim > 1 or self.reg_scale == 0:
+            raise ValueError(f"lambda_ssim must be in 0..1 and lambda_reg_scale > 0, got {self.ssim}, {self.reg_scale}")
+
+
+GAUSS = ("means", "quats", "scales", "opacities", "sh")
 
 
 def gaussian_window(size=11, sigma=1.5):
@@ -42,9 +52,8 @@ def gaussian_window(size=11, sigma=1.5):
     return g / g.sum()
 
 
-def ssim(x, y, size=11, sigma=1.5, reduce=True):
-    """Structural similarity of images x, y (B,C,H,W) in [0,1] with an 11x11 Gaussian window, zero-padded as in
-    3DGS's ssim; the mean over pixels, or the per-pixel map (B,C,H,W) with reduce=False."""
+def ssim(x, y, size=11, sigma=1.5):
+    """Mean structural similarity of images x, y (B,C,H,W) in [0,1], 11x11 Gaussian window zero-padded (3DGS)."""
     stats = torch.cat([x, y, x * x, y * y, x * y], 1)                   # (B, 5C, H, W): one blur for all five
     g = gaussian_window(size, sigma).to(x)
     k = stats.shape[1]
@@ -54,7 +63,7 @@ def ssim(x, y, size=11, sigma=1.5, reduce=True):
     var_x, var_y, cov = xx - mu_x ** 2, yy - mu_y ** 2, xy - mu_x * mu_y
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     s = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (var_x + var_y + c2))
-    return s.mean() if reduce else s
+    return s.mean()
 
 
 def masked_mean(x, mask):
@@ -63,123 +72,94 @@ def masked_mean(x, mask):
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
-GAUSS = ("means", "quats", "scales", "opacities", "sh")
-IMAGE = ("rgb", "depth", "valid", "K", "viewmat")
-
-
-def render(gauss, K, viewmat, size):
-    """Render M images of Gaussians gauss[k] (M,N,...) with cameras K (M,3,3), viewmat (M,4,4) (eq:current_render)."""
+def render(gauss, tgt):
+    """Render M images of Gaussians gauss[k] (M,N,...) with the target cameras tgt["K"] (M,3,3) at the target's
+    size and tgt["viewmat"] (M,4,4) (eq:current_render, eq:future_render): rgb, depth, alpha (M,C,S,S)."""
     with record_function("rasterizer"):
-        colors = splat.sh_to_color(gauss["sh"], gauss["means"], splat.camera_centers(viewmat))  # (M, N, 3)
-        return splat.rasterize(gauss["means"], gauss["quats"], gauss["scales"], gauss["opacities"], colors,
-                               viewmat, K, size, size)
-
-
-def image_terms(jobs, w):
-    """The RGB (L1 + D-SSIM), depth and alpha terms of every job, rendered in one rasterizer call: at these
-    sizes a call costs about the same for 1 image as for 4, the time goes into per-operation overhead.
-
-    jobs: {prefix: (gauss, tgt, alpha_term)}, gauss (M,N,...) one Gaussian set per image; tgt "rgb" (M,3,S,S) in
-    [0,1], "depth" (M,1,S,S) metres, "valid" (M,1,S,S) bool, "K" (M,3,3) at render size S, "viewmat" (M,4,4).
-    Returns {f"{prefix}_{term}": value} and {prefix: (rgb, depth, alpha)}.
-    """
-    if not jobs or not (w.rgb or w.depth or w.alpha):
-        return {}, {}
-    gauss = {k: torch.cat([g[k] for g, _, _ in jobs.values()]) for k in GAUSS}
-    tgt = {k: torch.cat([t[k] for _, t, _ in jobs.values()]) for k in IMAGE}
-    images = render(gauss, tgt["K"], tgt["viewmat"], tgt["rgb"].shape[-1])
+        size = tgt["rgb"].shape[-1]
+        colors = splat.sh_to_color(gauss["sh"], gauss["means"], splat.camera_centers(tgt["viewmat"]))  # (M, N, 3)
+        images = splat.rasterize(gauss["means"], gauss["quats"], gauss["scales"], gauss["opacities"], colors,
+                                 tgt["viewmat"], tgt["K"], size, size)
     for name, img in zip(("rgb", "depth", "alpha"), images):
         if not torch.isfinite(img).all():
-            raise FloatingPointError(f"the renderer produced a non-finite {name} image ({', '.join(jobs)})")
-    rgb, depth, alpha = images
-    l1 = (rgb - tgt["rgb"]).abs()                                        # (M, 3, S, S)
-    d_ssim = 1 - ssim(rgb, tgt["rgb"], reduce=False) if w.rgb and w.ssim else None  # (M, 3, S, S)
-    terms, out, start = {}, {}, 0
-    for prefix, (_, t, alpha_term) in jobs.items():
-        i = slice(start, start + len(t["rgb"]))
-        start = i.stop
-        out[prefix] = (rgb[i], depth[i], alpha[i])
-        if w.rgb:
-            terms[f"{prefix}_rgb"] = l1[i].mean() if d_ssim is None else \
-                (1 - w.ssim) * l1[i].mean() + w.ssim * d_ssim[i].mean()
-        if w.depth:
-            terms[f"{prefix}_depth"] = masked_mean((depth[i] - t["depth"]).abs(), t["valid"])
-        if w.alpha and alpha_term:
-            terms[f"{prefix}_alpha"] = masked_mean(1 - alpha[i], t["valid"])
-    return terms, out
+            raise FloatingPointError(f"the renderer produced a non-finite {name} image")
+    return images
 
 
-def repeat_views(gauss, V):
-    """World Gaussians (B,N,...) -> one copy per view (B*V,N,...): both views see the same shared world."""
+def per_view(gauss, V):
+    """World Gaussians (B,N,...) -> one copy per view (B*V,N,...): every view sees the same shared world."""
     return {k: gauss[k].repeat_interleave(V, 0) for k in GAUSS}
 
 
-def current_views(world, tgt):
-    """The images of L_cur (eq:current_objective): the Current World of the samples tgt["index"] (R,), once per
-    target view; tgt images are (R*V, ...) sample-major. Returns (gauss, tgt) for image_terms."""
-    idx, V = tgt["index"], tgt["K"].shape[0] // len(tgt["index"])
-    return repeat_views({k: world[k][idx] for k in GAUSS}, V), tgt
+def photometric(rgb, target, w):
+    """L_rgb: (1 - ssim) L1 + ssim (1 - SSIM), as in 3DGS. rgb, target (M,3,S,S) in [0,1]."""
+    return (1 - w.ssim) * (rgb - target).abs().mean() + w.ssim * (1 - ssim(rgb, target))
 
 
-def future_views(world, tgt):
-    """The images of L_fut (eq:future_objective): the Future World of each rendered sample tgt["index"] (R,) and
-    horizon slot tgt["slot"] (Hr,) whose t+h lies inside the episode (tgt["horizon_valid"] (R,Hr)), once per view,
-    seen with the cameras of t+h; tgt images are (R*Hr*V, ...) in (sample, slot, view) order. Returns (gauss, tgt)
-    for image_terms, or None when no horizon is valid."""
-    idx, slot, fut = tgt["index"], tgt["slot"], world["future"]
-    V = tgt["K"].shape[0] // (len(idx) * len(slot))
-    pairs = tgt["horizon_valid"].flatten()                               # (R*Hr,) invalid horizons: no target
-    if not pairs.any():
-        return None
-    gauss = {k: fut[k][idx][:, slot].flatten(0, 1)[pairs] for k in GAUSS}
-    keep = pairs.repeat_interleave(V)                                    # (R*Hr*V,)
-    return repeat_views(gauss, V), {k: tgt[k][keep] for k in IMAGE}
+def current_loss(world, tgt, w):
+    """L_cur = lambda_rgb L_rgb + lambda_depth L_depth + lambda_alpha L_alpha + lambda_reg L_reg
+    (eq:current_objective). world: the Current World of R samples (R,N,...); tgt: their images seen from V views,
+    (R*V, ...) sample-major: "rgb" (R*V,3,S,S), "depth" and "valid" (R*V,1,S,S), "K" at size S, "viewmat".
+    Returns the loss, its terms and the rendered images."""
+    V = len(tgt["K"]) // len(world["means"])
+    rgb, depth, alpha = render(per_view(world, V), tgt)
+    terms = {"rgb": photometric(rgb, tgt["rgb"], w),
+             "depth": masked_mean((depth - tgt["depth"]).abs(), tgt["valid"]),
+             "alpha": masked_mean(1 - alpha, tgt["valid"]),
+             "reg": F.relu(world["scales"] - w.reg_scale).mean() / w.reg_scale}
+    loss = w.rgb * terms["rgb"] + w.depth * terms["depth"] + w.alpha * terms["alpha"] + w.reg * terms["reg"]
+    return loss, terms, (rgb, depth, alpha)
 
 
-def motion_terms(world, tgt, w):
-    """L_flow and L_stat of L_fut (eq:future_objective) for residual futures: m * delta_mu of every Gaussian
-    against the exact 3D flow of its source pixel, "flow" (R,Hr,N,3), where "flow_valid" (R,Hr,N); and |m delta_mu|
-    where "static" says nothing moved. L_stat is static consistency, so it comes with the motion gate: a future
-    without a gate (`coupled`, m = 1) has L_flow only."""
-    fut, terms = world["future"], {}
-    motion = fut["motion"][tgt["index"]][:, tgt["slot"]]                 # (R, Hr, N, 3) m * delta_mu
-    ok = tgt["flow_valid"] & tgt["horizon_valid"][..., None]
-    if w.flow:
-        terms["fut_flow"] = masked_mean((motion - tgt["flow"]).abs().sum(-1), ok)
-    if w.stat and fut["gate"] is not None:
-        terms["fut_stat"] = masked_mean(motion.abs().sum(-1), ok & tgt["static"])
-    return terms
+def future_loss(future, tgt, w):
+    """L_fut (eq:future_objective) = lambda_rgb L_rgb + lambda_depth L_depth over the Future Worlds G_{t+h} seen with
+    the cameras of t+h, + lambda_flow L_flow + lambda_stat L_stat for residual futures. future: the head's futures
+    of R samples at the horizon slots tgt["slot"] (Hr,), each (R,Hn,N,...); tgt images (R*Hr*V, ...) in (sample,
+    slot, view) order, "horizon_valid" (R,Hr) where t+h lies inside the episode, per-Gaussian "flow" (R,Hr,N,3),
+    "flow_valid" and "static" (R,Hr,N). The weight w_h is uniform: every rendered image counts the same."""
+    R, slot, ok = len(future["means"]), tgt["slot"], tgt["horizon_valid"]  # ok (R, Hr)
+    V = len(tgt["K"]) // (R * len(slot))
+    loss, terms, images = future["means"].new_zeros(()), {}, None
+    if ok.any():                                                         # horizons past the episode: no target
+        gauss = {k: future[k][:, slot][ok] for k in GAUSS}               # (n_ok, N, ...)
+        seen = {k: tgt[k][ok.flatten().repeat_interleave(V)] for k in ("rgb", "depth", "valid", "K", "viewmat")}
+        rgb, depth, alpha = images = render(per_view(gauss, V), seen)
+        terms["rgb"] = photometric(rgb, seen["rgb"], w)
+        terms["depth"] = masked_mean((depth - seen["depth"]).abs(), seen["valid"])
+        loss = w.rgb * terms["rgb"] + w.depth * terms["depth"]
+    if future["motion"] is not None:                                     # residual futures: coupled, full
+        motion = future["motion"][:, slot]                               # (R, Hr, N, 3) m * delta_mu
+        moving = tgt["flow_valid"] & ok[..., None]                       # (R, Hr, N)
+        terms["flow"] = masked_mean((motion - tgt["flow"]).abs().sum(-1), moving)  # L_flow
+        loss = loss + w.flow * terms["flow"]
+        if future["gate"] is not None:                                   # static consistency needs the gate m
+            terms["stat"] = masked_mean(motion.abs().sum(-1), moving & tgt["static"])  # L_stat
+            loss = loss + w.stat * terms["stat"]
+    return loss, terms, images
 
 
 def action_loss(out):
-    """L_act: flow-matching velocity MSE, every action dimension is real (no padding to a wider action)."""
+    """L_act: flow-matching velocity MSE; every action dimension is real (no padding to a wider action)."""
     return F.mse_loss(out["v"], out["u"])
 
 
 def total_loss(out, targets, w):
-    """eq:joint_objective. out: the policy's forward dict; targets: {"cur": ..., "fut": ...} or missing parts.
-    Returns the scalar loss, a dict of float terms for the log and the rendered images (for figures)."""
+    """L = L_act + lambda_cur L_cur + lambda_fut L_fut (eq:joint_objective). out: the policy's forward dict;
+    targets: {"cur": ..., "fut": ...} for the samples the head decoded, or {} for variants without a head.
+    Returns the loss and a dict of float terms for the log ("act", "cur_rgb", ..., "fut_flow", ...)."""
     loss = action_loss(out)
-    terms, jobs, images = {"act": loss.detach()}, {}, {}
-    world = out.get("world")
-    cur = world is not None and bool(w.cur) and "cur" in targets
-    fut = world is not None and world.get("future") is not None and bool(w.fut) and "fut" in targets
-    if cur:
-        jobs["cur"] = (*current_views(world, targets["cur"]), True)
-    if fut and (views := future_views(world, targets["fut"])) is not None:
-        jobs["fut"] = (*views, False)                                    # no alpha term: eq:future_objective
-    world_terms, images = image_terms(jobs, w)
-    if cur and w.reg:
-        world_terms["cur_reg"] = F.relu(world["scales"] - w.reg_scale).mean() / w.reg_scale
-    if fut and world["future"].get("delta") is not None:                 # residual futures (coupled, full)
-        world_terms.update(motion_terms(world, targets["fut"], w))
-    # w_h is uniform: every rendered (sample, horizon) image counts the same in the means of image_terms
-    lam = {"cur": w.cur, "fut": w.fut}
-    for name, value in world_terms.items():
-        prefix, term = name.split("_")
-        loss = loss + lam[prefix] * getattr(w, term) * value
-    terms.update(world_terms)
+    log = {"act": loss}
+    world = out["world"]
+    if world is not None and "cur" in targets:
+        l_cur, terms, _ = current_loss(world, targets["cur"], w)
+        loss = loss + w.cur * l_cur
+        log.update({f"cur_{k}": v for k, v in terms.items()})
+    if world is not None and world.get("future") is not None and "fut" in targets:
+        l_fut, terms, _ = future_loss(world["future"], targets["fut"], w)
+        loss = loss + w.fut * l_fut
+        log.update({f"fut_{k}": v for k, v in terms.items()})
+    log = {k: float(v.detach()) for k, v in log.items()}
     if not torch.isfinite(loss):
-        bad = [k for k, v in terms.items() if not math.isfinite(float(v.detach()))]
+        bad = [k for k, v in log.items() if not math.isfinite(v)]
         raise FloatingPointError(f"non-finite loss; non-finite terms: {bad or 'the sum'}")
-    return loss, {k: float(v.detach()) for k, v in terms.items()}, images
+    return loss, log

@@ -7,14 +7,12 @@ smaller weights attends to that prefix layer by layer and turns a robot-state to
 velocity (eq:world_conditioned_action). During training only, the World Representation Head decodes H^S into a dense
 pixel-aligned field of 3D Gaussians, the Current World G_t, and H^P into Future Worlds G_{t+h} that move the same
 Gaussians (eq:state_decode .. eq:future_world). Rendering and losses live in splat.py / losses.py; `deploy()` drops
-the head. `python model.py --bench` prints parameter counts, action-chunk latency and training-step time.
+the head. `load_checkpoint` and `Policy.from_checkpoint` rebuild a trained policy from a file written by train.py.
 """
-import argparse
 import dataclasses
 import math
+import os
 import re
-import statistics
-import time
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -65,13 +63,16 @@ class ModelConfig:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; valid variants: {', '.join(VARIANTS)}")
         self.vocab, self.horizons = tuple(self.vocab), tuple(self.horizons)  # lists after a JSON round trip
-        grid = math.isqrt(self.n_state_tokens)
+        grid = max(1, math.isqrt(self.n_state_tokens))
         up = self.field_size // grid
-        assert grid * grid == self.n_state_tokens, "n_state_tokens must be a perfect square"
-        assert len(self.horizons) == self.n_pred_tokens, "one horizon per World Prediction Token"
-        assert up * grid == self.field_size and up & (up - 1) == 0, "field_size = grid * a power of 2"
-        assert self.image_size % 2 ** self.stem_layers == 0, "image_size must be divisible by 2**stem_layers"
-        assert self.vocab[:2] == (PAD, UNK), "vocab must start with (pad, unk)"
+        for ok, rule in ((grid * grid == self.n_state_tokens, "n_state_tokens must be a perfect square"),
+                         (len(self.horizons) == self.n_pred_tokens, "horizons needs one entry per n_pred_tokens"),
+                         (up * grid == self.field_size and up & (up - 1) == 0,
+                          "field_size must be sqrt(n_state_tokens) times a power of 2"),
+                         (self.image_size % 2 ** self.stem_layers == 0, "image_size must divide by 2**stem_layers"),
+                         (self.vocab[:2] == (PAD, UNK), "vocab must start with (pad, unk)")):
+            if not ok:
+                raise ValueError(rule)
 
     @property
     def has_world_tokens(self):
@@ -212,8 +213,8 @@ class Backbone(nn.Module):
         self.norm = nn.RMSNorm(d)
 
     def forward(self, rgb, ids, text_mask, world=None, out_rows=None):
-        """Returns the final hidden states (B, Lp, d), or with out_rows those of the world tokens of the samples
-        out_rows only (the last layer computes nothing else), the per-layer K/V, the key mask and stem features."""
+        """Returns the final hidden states (B, Lp, d), the per-layer K/V, the key mask and the stem features.
+        out_rows (training): the last layer computes its output for the world tokens of these samples only."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
         feat = self.stem(pix).unflatten(0, (B, V))  # (B, V, d, g, g)
@@ -224,11 +225,11 @@ class Backbone(nn.Module):
             x.append(world)  # (B, N_s + N_p, d)
             mask.append(torch.ones(B, world.shape[1], dtype=torch.bool, device=rgb.device))
         x, mask = torch.cat(x, 1), torch.cat(mask, 1)  # (B, Lp, d), (B, Lp)
-        kv, n_world = [], 0 if world is None else world.shape[1]
+        kv = []
         for i, block in enumerate(self.layers):
             last = out_rows is not None and i == len(self.layers) - 1
-            x, kv_l = block(x, mask, out=(out_rows, n_world) if last else None)  # bidirectional over the prefix
-            kv.append(kv_l)
+            x, kv_l = block(x, mask, out=(out_rows, world.shape[1] if world is not None else 0) if last else None)
+            kv.append(kv_l)  # bidirectional over the prefix
         return self.norm(x), kv, mask, feat
 
 
@@ -377,7 +378,7 @@ class WorldHead(nn.Module):
 class Prefix(NamedTuple):
     kv: list  # per layer (k, v), each (B, h, Lp, hd)
     mask: torch.Tensor  # (B, Lp) key padding mask, True = attend
-    h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL, None when encoded with out_rows
+    h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL; None when encoded with out_rows
     h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05; with out_rows (len(out_rows), N_s, d)
     h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05; with out_rows (len(out_rows), N_p, d)
     img_feat: torch.Tensor  # (B, V, d, g, g) stem features
@@ -426,9 +427,9 @@ class Policy(nn.Module):
 
     def encode(self, obs, out_rows=None):
         """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache.
-        out_rows (training): the samples whose H^S, H^P the head will read. The expert reads only K/V, so nothing
-        else needs the last layer's output, which is then computed for those rows alone: the same values and
-        gradients, without a last-layer backward over the whole batch."""
+        out_rows (training): the samples whose H^S, H^P the head reads. The expert reads only K/V, so nothing else
+        needs the last layer's output: computing it for those rows alone gives the same values and gradients and
+        saves a last-layer backward over the whole batch (10% of a `full` step, train.py --bench)."""
         ids, text_mask = (x.to(obs["rgb"].device) for x in self.tokenizer.encode(obs["instruction"]))
         world = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None
         h, kv, mask, feat = self.backbone(obs["rgb"], ids, text_mask, world, out_rows)
@@ -447,10 +448,9 @@ class Policy(nn.Module):
         """Training forward: flow-matching velocity and target, and (with a head) the decoded worlds of the
         samples world_index (default all; decoding only the samples that will be rendered saves the head's cost)."""
         B = batch["rgb"].shape[0]
-        device = batch["rgb"].device
-        rows = torch.arange(B, device=device) if world_index is None else torch.as_tensor(world_index, device=device)
-        with record_function("backbone"):  # the last layer's output only where the head reads it (none: pi05)
-            prefix = self.encode(batch, rows if self.head is not None else rows[:0])
+        rows = torch.arange(B, device=batch["rgb"].device) if world_index is None else world_index
+        with record_function("backbone"):
+            prefix = self.encode(batch, rows if self.head is not None else rows[:0])  # none: pi05, tokens
         actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H_a, A)
         noise = torch.randn_like(actions) if noise is None else noise  # (B, H_a, A)
         if time is None:
@@ -463,10 +463,15 @@ class Policy(nn.Module):
             v = self.velocity(prefix, x_t, time)  # (B, H_a, A)
         world = None
         if self.head is not None:
-            with record_function("head"):  # prefix.h_s, h_p hold the rows already
-                world = self.head(prefix.h_s, prefix.h_p, prefix.img_feat[rows], batch["K"][rows],
-                                  batch["viewmat"][rows])
+            with record_function("head"):
+                world = self.decode_world(prefix, batch, rows)
         return {"v": v, "u": noise - actions, "world": world}
+
+    def decode_world(self, prefix, obs, rows):
+        """The World Representation Head on the samples `rows` of obs (training only); prefix: encode(obs) or
+        encode(obs, rows), whose H^S, H^P hold those rows alone."""
+        h_s, h_p = (prefix.h_s, prefix.h_p) if prefix.h_vl is None else (prefix.h_s[rows], prefix.h_p[rows])
+        return self.head(h_s, h_p, prefix.img_feat[rows], obs["K"][rows], obs["viewmat"][rows])
 
     @torch.no_grad()
     def sample_actions(self, obs, noise=None, num_steps=None):
@@ -492,54 +497,34 @@ class Policy(nn.Module):
         counts = {k: sum(p.numel() for p in m.parameters()) if m is not None else 0 for k, m in parts.items()}
         return {**counts, "total": sum(counts.values())}
 
-
-def dummy_batch(cfg, B, instruction="pick up the red block and place it on the plate"):
-    """Random inputs with a plausible camera rig (for the bench and tests): agentview 1 m back, wrist above."""
-    K = torch.tensor([[cfg.image_size, 0, cfg.image_size / 2], [0, cfg.image_size, cfg.image_size / 2], [0, 0, 1.0]])
-    viewmat = torch.eye(4).repeat(cfg.n_views, 1, 1)  # (V, 4, 4)
-    viewmat[:, 2, 3] = torch.linspace(1.0, 0.3, cfg.n_views)
-    return {"rgb": torch.rand(B, cfg.n_views, 3, cfg.image_size, cfg.image_size),
-            "state": torch.randn(B, cfg.state_dim) * 0.1, "instruction": [instruction] * B,
-            "K": K.expand(B, cfg.n_views, 3, 3).clone(), "viewmat": viewmat.expand(B, -1, -1, -1).clone(),
-            "actions": torch.randn(B, cfg.chunk, cfg.action_dim) * 0.01}
-
-
-def bench():
-    torch.set_num_threads(2)
-    torch.manual_seed(0)
-    vocab = Tokenizer.build(["pick up the red block and place it on the plate"])
-    base = Policy(ModelConfig(variant="pi05", vocab=vocab)).eval()
-    full = Policy(ModelConfig(variant="full", vocab=vocab))
-    deployed = full.deploy()
-    for name, p in (("pi05", base), ("full (training)", full), ("full (deployed)", deployed)):
-        print(f"params {name:16s} " + "  ".join(f"{k} {v / 1e6:.3f}M" for k, v in p.param_counts().items()))
-    obs, lat = dummy_batch(base.cfg, 1), {"pi05": [], "full": []}
-    for i in range(25):  # interleaved so that load from other processes hits both alike; first 5 are warm-up
-        for name, p in (("pi05", base), ("full", deployed)):
-            t0 = time.perf_counter()
-            p.sample_actions(obs)
-            if i >= 5:
-                lat[name].append(time.perf_counter() - t0)
-    m = {k: statistics.median(v) * 1e3 for k, v in lat.items()}
-    print(f"action chunk latency (B=1, {base.cfg.flow_steps} Euler steps, median of 20): "
-          f"pi05 {m['pi05']:.2f} ms, full (deployed) {m['full']:.2f} ms, ratio {m['full'] / m['pi05']:.3f}")
-    batch = dummy_batch(base.cfg, 32)
-    for name, p in (("pi05", base.train()), ("full", full)):
-        steps = []
-        for i in range(4):
-            t0 = time.perf_counter()
-            out = p(batch)
-            loss = F.mse_loss(out["v"], out["u"])
-            if out["world"] is not None:  # stand-in for the rendering losses: touch every head output
-                loss = loss + sum(v.mean() for v in out["world"].values() if torch.is_tensor(v))
-                loss = loss + sum(v.mean() for v in out["world"]["future"].values() if v is not None)
-            loss.backward()
-            steps.append(time.perf_counter() - t0)
-        print(f"train step (B=32, forward+backward, model only) {name}: {statistics.median(steps[1:]) * 1e3:.0f} ms")
+    @classmethod
+    def from_checkpoint(cls, ckpt, weights="ema"):
+        """The policy a checkpoint dict (load_checkpoint) describes, its vocabulary and normalisation included;
+        weights "ema" (for evaluation) or "model" (the raw training weights)."""
+        try:
+            policy = cls(ModelConfig(**ckpt["model_config"]))
+            policy.load_state_dict(ckpt[weights])
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ValueError(f"checkpoint does not match this code's model: {first}") from e
+        return policy
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
-    parser.add_argument("--bench", action="store_true", help="parameter counts, latency and training-step time")
-    if parser.parse_args().bench:
-        bench()
+CKPT_FORMAT = "gaussiandream-pp-teaching/2"
+
+
+def load_checkpoint(path, map_location="cpu"):
+    """The checkpoint dict train.py wrote, or a ValueError naming the problem. Loaded with weights_only=True:
+    a checkpoint holds tensors, numbers, strings, lists and dicts only, so opening one cannot run code."""
+    retrain = f"recreate it with: python train.py --out {os.path.dirname(path) or '.'}"
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no checkpoint at {path}; {retrain}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # corrupt, not a torch file, or objects other than plain data (refused unread)
+        raise ValueError(f"checkpoint {path} is corrupt, not a torch file, or holds objects other than tensors "
+                         f"and plain data (refused, loading it could run code): {type(e).__name__}; {retrain}") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
+        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"checkpoint {path} has format {found!r}, this code reads {CKPT_FORMAT!r}; {retrain}")
+    return ckpt

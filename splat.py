@@ -1,57 +1,56 @@
 """Differentiable 3D Gaussian splatting rasterizer in pure PyTorch.
 
-The classic 3DGS renderer (Kerbl et al. 2023, "3D Gaussian Splatting for
-Real-Time Radiance Field Rendering") with the conventions of gsplat's default
-mode, written for a CPU and to be read top to bottom:
+The classic 3DGS renderer (Kerbl et al. 2023) with the semantics of gsplat
+1.5.3's default `rasterization` (classic, packed=False, 16x16 tiles, "RGB+ED",
+no background: black), written for a CPU and to be read top to bottom:
 
-1. Covariance (paper eq. 6).  A Gaussian has mean mu, unit quaternion q and
-   scales s.  Sigma = M M^T with M = R(q) diag(s) is positive semi-definite
-   by construction, whatever the optimiser does to q and s.
-2. Projection (paper eq. 5, EWA splatting).  The mean goes to the camera,
-   t = W mu + t_w2c, and to pixels, (fx t_x / t_z + cx, fy t_y / t_z + cy).
-   That map is not linear, so the 2D covariance uses its Jacobian J at t:
-   Sigma_2d = J W Sigma W^T J^T = (J W M)(J W M)^T.  Like gsplat, J is taken
-   with t_x/t_z and t_y/t_z clamped to 30% beyond the image edge, so that
-   Gaussians far beside the view do not get huge, meaningless splats.
-3. Conic and radius.  0.3 px^2 is added to the diagonal of Sigma_2d (a
-   low-pass filter: every splat covers about a pixel); its inverse, the conic
-   (a, b, c), gives power = 0.5 (a dx^2 + c dy^2) + b dx dy for the offset
-   (dx, dy) of the projected mean from a pixel centre.  A Gaussian reaches
-   the pixels whose centres lie in the square of half-width
-   r = ceil(3 sqrt(largest eigenvalue)) around its mean.  Gaussians nearer
-   than 0.01 (or behind the camera), degenerate, or off the image are culled.
-4. Tiles and depth order (paper Sec. 6).  The image is cut into 8x8 tiles.
-   Each (image, tile, Gaussian) overlap is a pair; sorting the pairs by
-   (image, tile, depth) gives every tile its near-to-far list, packed into a
-   padded (tiles, K) index tensor, K the true longest list: nothing is ever
-   dropped.  Padding points at a null Gaussian that is never drawn.
-5. Compositing (paper eq. 3).  alpha = min(0.999, o exp(-power)); pairs with
-   alpha < 1/255 are skipped.  With T_k = prod_{j<k} (1 - alpha_j) a pixel
-   gets C = sum_k w_k c_k + T_final * background, w_k = alpha_k T_k.  It stops
-   at the first Gaussian that would bring T to 1e-4 or below and draws
-   neither that one nor any behind it.  T only decreases along the list, so
-   the rule is a threshold on a cumulative product, and the paper's loop
-   becomes a few whole-tensor operations on (tiles, pixels, K) tensors.
-   Depth is the w-weighted mean of camera z; alpha = sum_k w_k = 1 - T_final.
+1. Covariance (paper eq. 6).  Sigma = M M^T with M = R(q) diag(s) for unit
+   quaternion q and scales s: positive semi-definite by construction.
+2. Projection (paper eq. 5, EWA).  t = W mu + t_w2c in the camera, pixel
+   (fx t_x / t_z + cx, fy t_y / t_z + cy), and Sigma_2d = (J W M)(J W M)^T
+   with J the Jacobian of that map at t, taken with t_x/t_z clamped to
+   [-(cx/fx + 0.3 tan_x), (W - cx)/fx + 0.3 tan_x], tan_x = W / (2 fx)
+   (likewise y): Gaussians far beside the view get no huge splats.
+3. Conic, box, culling (gsplat's fused projection kernel).  0.3 px^2 is
+   added to the diagonal of Sigma_2d; its inverse, the conic (a, b, c), gives
+   sigma = 0.5 (a dx^2 + c dy^2) + b dx dy for the offset (dx, dy) of the
+   mean from a pixel centre (j+0.5, i+0.5).  Box radii r = ceil(k sqrt(
+   Sigma_2d[x,x])), ceil(k sqrt(Sigma_2d[y,y])), k = min(3.33, sqrt(2 ln(255
+   o))) (`rasterization` hands gsplat's projection the opacities for this).
+   Culled: z outside [0.01, 1e10], det(Sigma_2d) <= 0, o < 1/255, both radii
+   0, a box off the image (mean + r <= 0 or mean - r >= size, per axis).
+4. Tiles (paper Sec. 6).  A Gaussian is listed in the 16x16 tiles
+   [floor((m - r)/16), ceil((m + r)/16)) per axis, each list near to far by
+   the camera z of the mean (ties: index order), and is evaluated at every
+   pixel of every tile it is listed in.
+5. Compositing (paper eq. 3), per pixel along its tile's list: skip if sigma
+   < 0; alpha = min(0.999, o exp(-sigma)); skip if alpha < 1/255; stop, and
+   draw neither it nor any behind it, once T (1 - alpha) <= 1e-4; else add
+   w (rgb, z, 1) with w = alpha T, T *= 1 - alpha.  rgb = sum w rgb + T
+   background, alpha = 1 - T, depth = sum w z / max(alpha, 1e-10) (expected
+   depth).  T only falls along the list, so the loop is a threshold on a
+   cumulative product: whole-tensor operations on (blocks, pixels, K).
 
-Speed.  Written as a sum of squares, power = (s dx + t dy)^2 + e dy^2, log
-alpha splits into terms per pixel row and column of a tile, and about ten
-cheap passes over the (tiles, pixels, K) tensors remain.  Tiles, longest list
-first, go in cache-sized runs, each padded only to its own longest list, and
-that stage has a hand-written backward (_RenderTiles): autograd would store a
-dozen tensors of that size.  The dense reference runs the same functions under
-plain autograd and checks it.
+Only the computing is ours.  The box with k = sqrt(2 ln(255 o)) bounds the
+ellipse o exp(-sigma) = 1/255, so for o <= 1 pixels outside it are skipped
+anyway: work goes in 8x8 blocks, each listing the Gaussians whose box reaches
+it, with the image of 16x16 tiles.  For o > 1 (allowed, as in gsplat; k is
+capped at 3.33) a block takes its whole tile's list.  (gsplat's pure-PyTorch
+_torch_impl.py uses k = 3.33 always: other tile lists, the same image for
+o <= 1, as sqrt(2 ln 255) < 3.33.)  sigma is computed as a sum of squares,
+(s dx + t dy)^2 + e dy^2, never < 0, and alpha as exp(log o - sigma):
+changes at rounding level.  Against a transcription of gsplat 1.5.3's
+kernels (the tests; 500 to 3000 Gaussians, 64x64 to 128x128): rgb, depth and
+alpha within 1e-14 in float64, 6e-6 in float32, where a pair whose alpha
+rounds across 1/255 could still differ by ~4e-3 (not seen in those scenes).
 
-Deviations from gsplat, on purpose.  gsplat lets a Gaussian reach every pixel
-of every 16x16 tile its square touches, so its images depend a little on the
-tile size; here it reaches exactly the pixels inside its square, and the
-result does not depend on tile_size.  The sum of squares is >= 0 also after
-rounding, so gsplat's "skip if power < 0" never fires, and alpha is taken as
-exp(log o - power): both change results at the level of rounding only.
-
+Speed.  In that form log alpha splits into terms per pixel row and column of
+a block: about ten cheap passes remain.  Blocks, longest list first, go in
+cache-sized runs, each padded only to its own longest list, and that stage
+has a hand-written backward (_RenderTiles; autograd would store a dozen
+tensors of that size and is 1.5-3x slower).  rasterize_dense (all pairs,
+gsplat's formulas, plain autograd) checks it; `python splat.py --bench`.
 Also here: sh_to_color (degree-1 spherical harmonics) and camera_centers.
-rasterize_dense, the all-pairs reference, serves the tests and the benchmark,
-`python splat.py --bench`.
 """
 import argparse
 import functools
@@ -62,13 +61,14 @@ import torch
 import torch.nn.functional as F
 
 NEAR_PLANE, FAR_PLANE = 0.01, 1e10
-BLUR = 0.3            # px^2 added to the 2D covariance diagonal (low-pass filter)
+BLUR = 0.3            # px^2 added to the 2D covariance diagonal (gsplat's eps2d)
 FOV_SLACK = 0.3       # J is clamped to tan(half fov) * 0.3 beyond the image edge
+EXTEND = 3.33         # gsplat's largest box half-width, in standard deviations
 ALPHA_MIN, ALPHA_MAX = 1.0 / 255.0, 0.999   # 1 - alpha >= 0.001: T never reaches 0
 LOG_ALPHA_MAX = math.log(ALPHA_MAX) - 1e-6  # exp() of anything below stays below ALPHA_MAX
 T_MIN = 1e-4
-OFF = 1e15            # added to ux outside a Gaussian's square: OFF^2 still fits in float32
-TILE_SIZE = 8
+TILE_SIZE = 16        # gsplat's tiles: part of the semantics (step 4)
+BLOCK = 8             # compute blocks, BLOCK divides TILE_SIZE: speed only
 SH_C0, SH_C1 = 0.28209479177387814, 0.4886025119029199
 
 
@@ -87,8 +87,8 @@ def _check(name, x, shape, like=None):
 
 
 def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                  background, tile_size=TILE_SIZE):
-    for name, v in (("width", width), ("height", height), ("tile_size", tile_size)):
+                  background):
+    for name, v in (("width", width), ("height", height)):
         if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
             raise ValueError(f"{name} must be a positive int, got {v!r}")
     _check("means", means, (None, None, 3))
@@ -121,12 +121,14 @@ def covariance_factor(quats, scales):
     return quat_to_rotmat(quats) * scales[..., None, :]                # scales the columns of R
 
 
-# 2. + 3. Projection, conic and radius --------------------------------------------
+# 2. + 3. Projection, conic, box and culling ------------------------------------------
 
-def project_gaussians(means, quats, scales, viewmats, Ks, width, height):
-    """Screen-space Gaussians: mean2d (B,N,2) px, conic (B,N,3) = (a, b, c),
-    depth (B,N) camera z, box (B,N,4) long = first/last pixel column and row
-    inside the 3-sigma square, valid (B,N).  Culled ones get finite stand-ins."""
+def project_gaussians(means, quats, scales, viewmats, Ks, width, height, opacities=None):
+    """Screen-space Gaussians as gsplat's fused projection: mean2d (B,N,2) px,
+    conic (B,N,3) = (a, b, c), depth (B,N) camera z, radii (B,N,2) long = box
+    half-widths in x, y (0 if culled) and valid (B,N).  Without opacities the
+    box uses k = 3.33 and opacity is not culled on.  Culled ones get finite
+    stand-ins."""
     W = viewmats[:, :3, :3]                                            # (B, 3, 3) world to camera
     mean_c = torch.einsum("bij,bnj->bni", W, means) + viewmats[:, None, :3, 3]   # (B, N, 3)
     WM = torch.einsum("bij,bnjk->bnik", W, covariance_factor(quats, scales))    # (B, N, 3, 3)
@@ -152,35 +154,43 @@ def project_gaussians(means, quats, scales, viewmats, Ks, width, height):
     mean2d = torch.stack([fx * x / z + cx, fy * y / z + cy], dim=-1)   # (B, N, 2)
 
     with torch.no_grad():                                              # piecewise constant
-        mid = 0.5 * (a + c)
-        radius = torch.ceil(3 * torch.sqrt(mid + torch.sqrt((mid * mid - det).clamp_min(0.01))))
+        k = torch.full_like(z, EXTEND)                                 # gsplat without opacities
+        if opacities is not None:                                      # o exp(-k^2/2) = 1/255
+            valid = valid & (opacities >= ALPHA_MIN)
+            k = torch.sqrt(2 * torch.log(opacities.clamp_min(ALPHA_MIN) / ALPHA_MIN))
+        radii = torch.ceil(k.clamp_max(EXTEND)[..., None] * torch.sqrt(torch.stack([a, c], -1)))
         size = torch.tensor([width, height], dtype=z.dtype, device=z.device)
-        lo = torch.ceil(mean2d - radius[..., None] - 0.5)              # |pixel centre - mean| <= r
-        hi = torch.floor(mean2d + radius[..., None] - 0.5)
-        first = torch.minimum(lo.clamp_min(0), size).long()            # (B, N, 2) x, y
-        last = torch.minimum(hi.clamp_min(-1), size - 1).long()
-        valid = valid & (first <= last).all(-1)                        # off the image: culled
-        box = torch.stack([first[..., 0], last[..., 0], first[..., 1], last[..., 1]], dim=-1)
-    return mean2d, conic, mean_c[..., 2], box, valid
+        seen = ((mean2d + radii > 0) & (mean2d - radii < size)).all(-1)
+        valid = valid & (radii > 0).any(-1) & seen                     # gsplat: radius_clip = 0
+        radii = torch.where(valid[..., None], radii, 0.0).long()
+    return mean2d, conic, mean_c[..., 2], radii, valid
+
+
+def _tile_range(mean2d, radii, tile, width, height):
+    """Tiles of side `tile` that a box touches, as gsplat's tile intersection:
+    first (inclusive) and end (exclusive) tile, x and y, (B,N,2) long each."""
+    m, r = mean2d.detach() / tile, radii.to(mean2d.dtype) / tile
+    n = torch.tensor([-(-width // tile), -(-height // tile)], device=m.device)
+    return (torch.minimum(torch.floor(m - r).clamp_min(0).long(), n),
+            torch.minimum(torch.ceil(m + r).clamp_min(0).long(), n))
 
 
 def _prepare(means, quats, scales, opacities, colors, viewmats, Ks, width, height):
     """Rows for the pixel stage, table (B,N,10) = mean2d, s, t, e, log(opacity),
-    rgb, z with power = (s dx + t dy)^2 + e dy^2: s = sqrt(a/2), t = b / (2 s),
-    e = c/2 - t^2 >= 0 as the conic is positive definite.  Also box, valid and
-    order (B,N), near to far.  Culled Gaussians become null rows."""
-    mean2d, conic, depth, box, valid = project_gaussians(means, quats, scales, viewmats, Ks,
-                                                         width, height)
+    rgb, z with sigma = (s dx + t dy)^2 + e dy^2: s = sqrt(a/2), t = b / (2 s),
+    e = c/2 - t^2 >= 0 as the conic is positive definite.  Also mean2d, radii,
+    valid and order (B,N), near to far.  Culled Gaussians become null rows."""
+    mean2d, conic, depth, radii, valid = project_gaussians(means, quats, scales, viewmats, Ks,
+                                                           width, height, opacities)
     a, b, c = conic.unbind(-1)                                         # (B, N) each
     s = torch.sqrt(0.5 * torch.where(valid, a, 1.0))                   # a > 0 when valid
     t = b / (2 * s)
     e = (0.5 * c - t * t).clamp_min(0.0)
-    live = valid & (opacities > 0)
-    log_o = torch.log(torch.where(live, opacities, 1.0))               # safe: no inf gradient
+    log_o = torch.log(torch.where(valid, opacities, 1.0))              # o >= 1/255 when valid
     table = torch.cat([mean2d, torch.stack([s, t, e, log_o], -1), colors, depth[..., None]], -1)
-    table = torch.where(live[..., None], table, _null_gaussian(table))
+    table = torch.where(valid[..., None], table, _null_gaussian(table))
     order = torch.sort(torch.where(valid, depth.detach(), math.inf), dim=1, stable=True).indices
-    return table, box, valid, order
+    return table, mean2d, radii, valid, order
 
 
 def _null_gaussian(table):
@@ -190,63 +200,62 @@ def _null_gaussian(table):
 
 # 4. Tile binning and depth sort --------------------------------------------------
 
-def _bin_tiles(box, valid, order, width, height, tile):
-    """Near-to-far lists per tile, longest first: idx (Tn, K) of flat indices
-    b*N + n (padding B*N: the null row), tile ids (Tn,) = (b * tiles_y +
-    tile_row) * tiles_x + tile_column, and list lengths (Tn,)."""
+def _bin_blocks(mean2d, radii, valid, order, opacities, width, height):
+    """Near-to-far lists per BLOCK x BLOCK block, longest first: idx (Tn, K) of
+    flat indices b*N + n (padding B*N: the null row), block ids (Tn,) =
+    (b * blocks_y + block_row) * blocks_x + block_column, list lengths (Tn,).
+    A block lists the Gaussians whose 16x16 tile list holds its tile and, for
+    o <= 1, whose box reaches the block (elsewhere alpha < 1/255: skipped)."""
     B, N = valid.shape
-    dev = box.device
-    tiles_x, tiles_y = -(-width // tile), -(-height // tile)
-    t0, t1 = box[..., 0::2] // tile, box[..., 1::2] // tile            # (B, N, 2) tile x, y
-    span = t1 - t0 + 1                                                 # (B, N, 2)
-    count = torch.where(valid, span[..., 0] * span[..., 1], 0)         # (B, N) tiles per Gaussian
+    dev = mean2d.device
+    blocks_x, blocks_y = -(-width // BLOCK), -(-height // BLOCK)
+    b0, b1 = _tile_range(mean2d, radii, BLOCK, width, height)          # (B, N, 2) each
+    t0, t1 = (t * (TILE_SIZE // BLOCK) for t in _tile_range(mean2d, radii, TILE_SIZE, width,
+                                                            height))  # in blocks
+    wide = (opacities > 1)[..., None]                # k = 3.33 may not hold all alpha >= 1/255
+    b0, b1 = torch.where(wide, t0, b0), torch.where(wide, t1, b1)      # t1 may pass the edge
+    span = (torch.minimum(b1, b0.new_tensor([blocks_x, blocks_y])) - b0).clamp_min(0)   # (B, N, 2)
+    count = torch.where(valid, span[..., 0] * span[..., 1], 0)         # (B, N) blocks per Gaussian
     # Visit the Gaussians image by image, near to far: pairs come out depth-sorted.
     gid = (order + N * torch.arange(B, device=dev)[:, None]).flatten()   # (B*N,)
     cnt = count.flatten()[gid]
     pair_g = torch.repeat_interleave(gid, cnt)                         # (P,) one entry per pair
     local = torch.arange(pair_g.numel(), device=dev) - torch.repeat_interleave(
-        torch.cumsum(cnt, 0) - cnt, cnt)                               # (P,) tile number in its box
-    t0, span = t0.flatten(0, 1)[pair_g], span.flatten(0, 1)[pair_g]    # (P, 2)
-    key = ((pair_g // N) * tiles_y + t0[:, 1] + local // span[:, 0]) * tiles_x \
-        + t0[:, 0] + local % span[:, 0]                                # (P,) tile id
-    if B * tiles_x * tiles_y < 2**31:
+        torch.cumsum(cnt, 0) - cnt, cnt)                               # (P,) rank in its range
+    b0, span = b0.flatten(0, 1)[pair_g], span.flatten(0, 1)[pair_g]    # (P, 2)
+    key = ((pair_g // N) * blocks_y + b0[:, 1] + local // span[:, 0]) * blocks_x \
+        + b0[:, 0] + local % span[:, 0]                                # (P,) block id
+    if B * blocks_x * blocks_y < 2**31:
         key = key.int()                                                # sorts about 2x faster
     key, perm = torch.sort(key, stable=True)                           # stable: keeps depth order
-    tiles, lengths = torch.unique_consecutive(key, return_counts=True)   # (Tn,)
-    row = torch.repeat_interleave(torch.arange(tiles.numel(), device=dev), lengths)   # (P,)
+    blocks, lengths = torch.unique_consecutive(key, return_counts=True)   # (Tn,)
+    row = torch.repeat_interleave(torch.arange(blocks.numel(), device=dev), lengths)   # (P,)
     slot = torch.arange(key.numel(), device=dev) - (torch.cumsum(lengths, 0) - lengths)[row]
     by_len = torch.argsort(lengths, descending=True, stable=True)
     rank = torch.empty_like(by_len)
     rank[by_len] = torch.arange(by_len.numel(), device=dev)
     K = int(lengths.max()) if lengths.numel() else 0                   # the true longest list
-    idx = torch.full((tiles.numel(), K), B * N, dtype=torch.long, device=dev)
+    idx = torch.full((blocks.numel(), K), B * N, dtype=torch.long, device=dev)
     idx[rank[row], slot] = pair_g[perm]
-    return idx, tiles[by_len].long(), lengths[by_len]
+    return idx, blocks[by_len].long(), lengths[by_len]
 
 
 # 5. Per-pixel opacity and front-to-back compositing ------------------------------
-# Layout (tiles, pixels, K): with the Gaussians innermost, broadcasts and the
+# Layout (blocks, pixels, K): with the Gaussians innermost, broadcasts and the
 # scans along K run over contiguous memory.
 
 def _offsets(g, xs, ys):
-    """mean2d - pixel centre of rows g (M, K, 10) at columns xs (M|1, Wt) and
-    rows ys (M|1, Ht): dx (M, Wt, K), dy (M, Ht, K)."""
+    """mean2d - pixel centre of rows g (M, K, 10) at columns xs (M, Wt) and
+    rows ys (M, Ht): dx (M, Wt, K), dy (M, Ht, K)."""
     return g[:, None, :, 0] - (xs[:, :, None] + 0.5), g[:, None, :, 1] - (ys[:, :, None] + 0.5)
 
 
-def _footprint(g, box, xs, ys):
+def _footprint(g, xs, ys):
     """log alpha at pixel (row i, column j) = v_i - (ux_j + uy_i)^2 with ux = s dx,
-    uy = t dy, v = log(o) - e dy^2.  Outside a Gaussian's square, OFF is added
-    to ux and OFF^2 subtracted from v: alpha is 0 and gradients stay finite.
-    Returns ux (M, Wt, K), uy and v (M, Ht, K)."""
+    uy = t dy, v = log(o) - e dy^2: ux (M, Wt, K), uy and v (M, Ht, K)."""
     _, _, s, t, e, log_o = g[..., :6].unbind(-1)                       # (M, K) each
     dx, dy = _offsets(g, xs, ys)
-    col, row = xs[:, :, None], ys[:, :, None]                          # (M|1, Wt, 1), (M|1, Ht, 1)
-    off_col = (col < box[:, None, :, 0]) | (col > box[:, None, :, 1])   # (M, Wt, K)
-    off_row = (row < box[:, None, :, 2]) | (row > box[:, None, :, 3])   # (M, Ht, K)
-    ux = s[:, None, :] * dx + OFF * off_col                            # cheaper than torch.where
-    v = log_o[:, None, :] - e[:, None, :] * dy * dy - OFF * OFF * off_row
-    return ux, t[:, None, :] * dy, v
+    return s[:, None, :] * dx, t[:, None, :] * dy, log_o[:, None, :] - e[:, None, :] * dy * dy
 
 
 @functools.lru_cache
@@ -256,7 +265,7 @@ def _just_below(x, dtype):
 
 
 def _alpha(ux, uy, v):
-    """alpha (M, Ht*Wt, K) = min(0.999, o exp(-power)), exactly 0 where below 1/255."""
+    """alpha (M, Ht*Wt, K) = min(0.999, o exp(-sigma)), exactly 0 where below 1/255."""
     u = ux[:, None, :, :] + uy[:, :, None, :]                          # (M, Ht, Wt, K)
     log_alpha = torch.addcmul(v[:, :, None, :], u, u, value=-1)
     # The floor only touches skipped pairs; exp() that underflows is ten times slower.
@@ -283,7 +292,7 @@ def _feats(g):
 
 
 def _runs(lengths, pixels, budget=1 << 18):
-    """Cut the tiles, longest list first, into runs of about `budget` pairs
+    """Cut the blocks, longest list first, into runs of about `budget` pairs
     (pixel, Gaussian), each padded only to its own longest list: [(slice, K)]."""
     runs, start, lengths = [], 0, lengths.tolist()
     while start < len(lengths):
@@ -294,24 +303,23 @@ def _runs(lengths, pixels, budget=1 << 18):
 
 
 class _RenderTiles(torch.autograd.Function):
-    """Packed tiles g (Tn, K, 10) -> (Tn, P, 5) sums of w * (rgb, z, 1), run by run.
+    """Packed blocks g (Tn, K, 10) -> (Tn, P, 5) sums of w * (rgb, z, 1), run by run.
     Saves T and ratio, two (r, P, K) tensors per run, for a hand-written backward."""
 
     @staticmethod
-    def forward(ctx, g, box, xs, ys, runs):
+    def forward(ctx, g, xs, ys, runs):
         out = g.new_zeros(g.shape[0], ys.shape[1] * xs.shape[1], 5)
         ctx.saved, ctx.runs = [], runs
         for s, K in runs:
-            alpha = _alpha(*_footprint(g[s, :K], box[s, :K], xs[s], ys[s]))   # (r, P, K)
-            w, T, ratio = _weights(alpha)
+            w, T, ratio = _weights(_alpha(*_footprint(g[s, :K], xs[s], ys[s])))   # (r, P, K)
             out[s] = torch.bmm(w, _feats(g[s, :K]))
             ctx.saved.append((T, ratio))
-        ctx.save_for_backward(g, box, xs, ys)
+        ctx.save_for_backward(g, xs, ys)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):                                       # (Tn, P, 5)
-        g, box, xs, ys = ctx.saved_tensors
+        g, xs, ys = ctx.saved_tensors
         grad = torch.zeros_like(g)
         for (s, K), (T, ratio) in zip(ctx.runs, ctx.saved):
             gs, go = g[s, :K], grad_out[s]                             # (r, K, 10), (r, P, 5)
@@ -324,7 +332,7 @@ class _RenderTiles(torch.autograd.Function):
             # q_k = alpha_k dL/dalpha_k = dL/dlog_alpha_k = ratio_k (T_{k+1} dL/dw_k - behind_k)
             q = ratio * torch.addcmul(minus_behind, T, gw)
             if gs[..., 5].max() >= LOG_ALPHA_MAX:                      # some alpha may be clamped
-                alpha = _alpha(*_footprint(gs, box[s, :K], xs[s], ys[s]))
+                alpha = _alpha(*_footprint(gs, xs[s], ys[s]))
                 q = torch.where(alpha < ALPHA_MAX, q, 0.0)             # min(0.999, .) is flat there
             q = q.unflatten(1, (ys.shape[1], xs.shape[1]))             # (r, Ht, Wt, K)
             _, _, s_, t, e, _ = gs[..., :6].unbind(-1)                 # (r, K) each
@@ -336,7 +344,7 @@ class _RenderTiles(torch.autograd.Function):
                 s_ * g_ux.sum(1), t * g_uy.sum(1) - 2 * e * g_vdy.sum(1),   # mx, my
                 (g_ux * dx).sum(1), (g_uy * dy).sum(1), -(g_vdy * dy).sum(1),   # s, t, e
                 g_v.sum(1)], dim=-1)                                   # log(o)
-        return grad, None, None, None, None
+        return grad, None, None, None
 
 
 def _finish(acc, background):
@@ -348,7 +356,7 @@ def _finish(acc, background):
 
 
 def rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-              background=None, *, tile_size=TILE_SIZE):
+              background=None):
     """Render B independent images: rgb (B,3,H,W), depth (B,1,H,W), alpha (B,1,H,W).
 
     means (B,N,3) world frame; quats (B,N,4) wxyz; scales (B,N,3) and
@@ -357,41 +365,56 @@ def rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, heig
     intrinsics (skew ignored); background (B,3) or None (black).
     """
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                  background, tile_size)
-    B, ts = means.shape[0], tile_size
-    table, box, valid, order = _prepare(means, quats, scales, opacities, colors, viewmats, Ks,
-                                        width, height)
-    idx, tiles, lengths = _bin_tiles(box, valid, order, width, height, ts)   # (Tn, K), (Tn,) x 2
+                  background)
+    B = means.shape[0]
+    table, mean2d, radii, valid, order = _prepare(means, quats, scales, opacities, colors,
+                                                  viewmats, Ks, width, height)
+    idx, blocks, lengths = _bin_blocks(mean2d, radii, valid, order, opacities, width, height)
     flat = torch.cat([table.flatten(0, 1), _null_gaussian(table)[None]])   # (B*N + 1, 10)
     g = flat.index_select(0, idx.flatten()).view(*idx.shape, 10)       # (Tn, K, 10)
-    g_box = torch.cat([box.flatten(0, 1), box.new_zeros(1, 4)])[idx]   # (Tn, K, 4)
 
-    tiles_x, tiles_y = -(-width // ts), -(-height // ts)
-    offs = torch.arange(ts, device=means.device)
-    xs = (tiles % tiles_x)[:, None] * ts + offs                        # (Tn, ts) pixel columns
-    ys = (tiles // tiles_x % tiles_y)[:, None] * ts + offs             # (Tn, ts) pixel rows
-    out = _RenderTiles.apply(g, g_box, xs, ys, _runs(lengths, ts * ts))   # (Tn, ts*ts, 5)
+    nx, ny = -(-width // BLOCK), -(-height // BLOCK)
+    offs = torch.arange(BLOCK, device=means.device)
+    xs = (blocks % nx)[:, None] * BLOCK + offs                         # (Tn, BLOCK) pixel columns
+    ys = (blocks // nx % ny)[:, None] * BLOCK + offs                   # (Tn, BLOCK) pixel rows
+    out = _RenderTiles.apply(g, xs, ys, _runs(lengths, BLOCK * BLOCK))   # (Tn, BLOCK^2, 5)
 
-    acc = out.new_zeros(B * tiles_y * tiles_x, ts * ts, 5).index_copy(0, tiles, out)
-    acc = acc.view(B, tiles_y, tiles_x, ts, ts, 5).permute(0, 5, 1, 3, 2, 4)
-    return _finish(acc.reshape(B, 5, tiles_y * ts, tiles_x * ts)[:, :, :height, :width], background)
+    acc = out.new_zeros(B * ny * nx, BLOCK * BLOCK, 5).index_copy(0, blocks, out)
+    acc = acc.view(B, ny, nx, BLOCK, BLOCK, 5).permute(0, 5, 1, 3, 2, 4)
+    return _finish(acc.reshape(B, 5, ny * BLOCK, nx * BLOCK)[:, :, :height, :width], background)
 
 
 def rasterize_dense(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
                     background=None):
-    """Reference for `rasterize`: same arguments and result, every Gaussian at
-    every pixel (memory B * N * H * W), plain autograd."""
+    """Reference for `rasterize`: same arguments and result, gsplat's formulas
+    for every (pixel, Gaussian) pair, a pair evaluated iff the pixel's 16x16
+    tile is in the Gaussian's tile range (memory B * N * H * W), plain autograd."""
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, background)
-    B = means.shape[0]
-    table, box, valid, order = _prepare(means, quats, scales, opacities, colors, viewmats, Ks,
-                                        width, height)
-    g = torch.gather(table, 1, order[..., None].expand(-1, -1, 10))    # (B, N, 10) near to far
-    g_box = torch.gather(box, 1, order[..., None].expand(-1, -1, 4))   # (B, N, 4)
-    xs = torch.arange(width, device=means.device)[None]                # (1, W)
-    ys = torch.arange(height, device=means.device)[None]               # (1, H)
-    w = _weights(_alpha(*_footprint(g, g_box, xs, ys)))[0]             # (B, H*W, N)
-    acc = torch.bmm(w, _feats(g))                                      # (B, H*W, 5)
-    return _finish(acc.view(B, height, width, 5).permute(0, 3, 1, 2), background)
+    dev = means.device
+    mean2d, conic, depth, radii, valid = project_gaussians(means, quats, scales, viewmats, Ks,
+                                                           width, height, opacities)
+    t0, t1 = _tile_range(mean2d, radii, TILE_SIZE, width, height)      # (B, N, 2) each
+    tx = torch.arange(width, device=dev) // TILE_SIZE                  # (W,) tile column of a pixel
+    ty = torch.arange(height, device=dev) // TILE_SIZE                 # (H,)
+    in_x = (t0[..., 0, None] <= tx) & (tx < t1[..., 0, None])          # (B, N, W)
+    in_y = (t0[..., 1, None] <= ty) & (ty < t1[..., 1, None])          # (B, N, H)
+    listed = valid[..., None, None] & in_y[..., :, None] & in_x[..., None, :]   # (B, N, H, W)
+    centre = functools.partial(torch.arange, dtype=means.dtype, device=dev)
+    dx = mean2d[..., 0, None, None] - (centre(width) + 0.5)            # (B, N, 1, W)
+    dy = mean2d[..., 1, None, None] - (centre(height) + 0.5)[:, None]  # (B, N, H, 1)
+    a, b, c = (conic[..., i, None, None] for i in range(3))
+    sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy            # (B, N, H, W)
+    sigma = torch.where(listed & (sigma >= 0), sigma, math.inf)        # inf: alpha 0, no NaN grads
+    alpha = (opacities[..., None, None] * torch.exp(-sigma)).clamp_max(ALPHA_MAX)
+    alpha = torch.where(alpha >= ALPHA_MIN, alpha, 0.0)
+    order = torch.sort(torch.where(valid, depth.detach(), math.inf), dim=1, stable=True).indices
+    alpha = alpha.gather(1, order[..., None, None].expand_as(alpha))   # near to far along dim 1
+    T_after = torch.cumprod(1 - alpha, dim=1)                          # T_{k+1}
+    T_before = torch.cat([torch.ones_like(T_after[:, :1]), T_after[:, :-1]], dim=1)
+    w = torch.where(T_after > T_MIN, alpha * T_before, 0.0)            # (B, N, H, W)
+    feats = torch.cat([colors, depth[..., None], torch.ones_like(depth[..., None])], -1)
+    feats = feats.gather(1, order[..., None].expand_as(feats))         # (B, N, 5)
+    return _finish(torch.einsum("bnhw,bnf->bfhw", w, feats), background)
 
 
 # View-dependent colour -------------------------------------------------------------
@@ -443,30 +466,28 @@ def _bench():
         for name in ("means", "quats", "scales", "opacities", "colors"):
             scene[name].requires_grad_(True)
 
-        def run(render, backward, images):
-            for s in images:                                           # dense: one by one (memory)
+        def run(render, backward, images):                             # dense: one by one (memory)
+            for s in images:
                 with torch.set_grad_enabled(backward):
                     out = render(**{k: v[s] if torch.is_tensor(v) else v for k, v in scene.items()})
                 if backward:
                     sum(o.sum() for o in out).backward()
 
-        def best_ms(fn, reps):                                         # min: the machine is shared
-            times = []
-            for _ in range(reps + (reps > 1)):                         # + a warm-up run
-                start = time.perf_counter()
-                fn()
-                times.append(time.perf_counter() - start)
-            return 1e3 * min(times[-reps:])
-
         ms = {}
         for label, render, images, reps in (
                 ("tiled", rasterize, [slice(None)], 5),
                 ("dense", rasterize_dense, [slice(i, i + 1) for i in range(8)], 1)):
-            ms[label] = [best_ms(lambda: run(render, bwd, images), reps) for bwd in (False, True)]
-            print(f"{label:>8} {'8 x 2048':>9} {f'{size}x{size}':>7} {ms[label][0]:8.1f} "
-                  f"{ms[label][1]:11.1f}")
-        print(f"{'speed-up':>8} {'':>9} {'':>7} {ms['dense'][0] / ms['tiled'][0]:7.1f}x "
-              f"{ms['dense'][1] / ms['tiled'][1]:10.1f}x")
+            for backward in (False, True):
+                times = []
+                for _ in range(reps + (reps > 1)):                     # + a warm-up run
+                    start = time.perf_counter()
+                    run(render, backward, images)
+                    times.append(time.perf_counter() - start)
+                ms[label, backward] = 1e3 * min(times[-reps:])         # min: the machine is shared
+            print(f"{label:>8} {'8 x 2048':>9} {f'{size}x{size}':>7} {ms[label, False]:8.1f} "
+                  f"{ms[label, True]:11.1f}")
+        print(f"{'speed-up':>8} {'':>9} {'':>7} {ms['dense', False] / ms['tiled', False]:7.1f}x "
+              f"{ms['dense', True] / ms['tiled', True]:10.1f}x")
 
 
 if __name__ == "__main__":

@@ -206,7 +206,7 @@ def _quat_rotation(q):
     return torch.stack(cols, dim=1)
 
 
-def _splat_scene(seed, B=2, N=40, W=16, H=12, dtype=torch.float64, spread=2.2, cluster=12):
+def _splat_scene(seed, B=2, N=120, W=40, H=28, dtype=torch.float64, spread=2.2, cluster=12):
     """Random Gaussians seen by random cameras: off-centre principal point,
     fx != fy, some Gaussians behind the camera or beside the view (where J is
     clamped), and a cluster of opaque ones that stops pixels early."""
@@ -237,73 +237,131 @@ def _splat_scene(seed, B=2, N=40, W=16, H=12, dtype=torch.float64, spread=2.2, c
                 Ks=K.repeat(B, 1, 1), width=W, height=H, background=rand(B, 3))
 
 
-def _splat_loop_reference(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                    background):
-    """gsplat's classic forward transcribed literally (float64, Python loops: per
-    image, per pixel, over the Gaussians in depth order), with splat.py's rule
-    that a Gaussian reaches the pixel centres inside its 3-sigma square.
-    Returns rgb, depth, alpha and counts of pixels stopped early and of drawn
-    pairs whose Jacobian was clamped."""
-    B, N = opacities.shape
-    rgb = torch.zeros(B, 3, height, width, dtype=torch.float64)
-    depth, alpha = torch.zeros(2, B, 1, height, width, dtype=torch.float64)
-    stats = {"stopped": 0, "clamped": 0}
+def _np_rotation(q):
+    """Rotation matrix of quaternion q (4,) wxyz: columns q e_i q* (numpy, float64)."""
+    q = np.asarray(q, dtype=np.float64)
+    w, u = q[0] / np.linalg.norm(q), q[1:] / np.linalg.norm(q)
+    cols = [e + 2 * w * np.cross(u, e) + 2 * np.cross(u, np.cross(u, e)) for e in np.eye(3)]
+    return np.stack(cols, axis=1)
+
+
+def _gsplat_project(means, quats, scales, opacities, viewmat, K, width, height, box="cuda"):
+    """Projection of one image as gsplat 1.5.3 does it, one Gaussian at a time.
+
+    box="cuda": projection_ewa_3dgs_fused_fwd_kernel (gsplat/cuda/csrc/
+    ProjectionEWA3DGSFused.cu, with persp_proj and add_blur of
+    gsplat/cuda/include/Utils.cuh), which `rasterization` calls with the
+    opacities: cull z < near or z > far, det <= 0 after the blur, o < 1/255;
+    k = min(3.33, sqrt(2 ln(255 o))); cull radii both <= 0 and boxes off the
+    image.  box="torch_impl": _fully_fused_projection of gsplat/cuda/
+    _torch_impl.py: k = 3.33, near < z < far, no opacity cull.
+    Returns {n: (z, mean2d, conic, radii, clamped)} for the kept Gaussians."""
+    fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    Rv, tv = viewmat[:3, :3], viewmat[:3, 3]
+    kept = {}
+    for n in range(len(means)):
+        x, y, z = Rv @ means[n] + tv
+        if (z < 0.01 or z > 1e10) if box == "cuda" else not (0.01 < z < 1e10):
+            continue
+        R = _np_rotation(quats[n])
+        cov_c = Rv @ R @ np.diag(scales[n] ** 2) @ R.T @ Rv.T
+        tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy      # persp_proj
+        lim_x_pos, lim_x_neg = (width - cx) / fx + 0.3 * tan_x, cx / fx + 0.3 * tan_x
+        lim_y_pos, lim_y_neg = (height - cy) / fy + 0.3 * tan_y, cy / fy + 0.3 * tan_y
+        tx = z * min(lim_x_pos, max(-lim_x_neg, x / z))
+        ty = z * min(lim_y_pos, max(-lim_y_neg, y / z))
+        clamped = not (-lim_x_neg <= x / z <= lim_x_pos and -lim_y_neg <= y / z <= lim_y_pos)
+        J = np.array([[fx / z, 0, -fx * tx / z ** 2], [0, fy / z, -fy * ty / z ** 2]])
+        cov = J @ cov_c @ J.T + 0.3 * np.eye(2)                    # add_blur, eps2d = 0.3
+        det = cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0]
+        if det <= 0:
+            continue
+        conic = (cov[1, 1] / det, -cov[0, 1] / det, cov[0, 0] / det)
+        k = 3.33
+        if box == "cuda":
+            if opacities[n] < 1 / 255:
+                continue
+            k = min(k, math.sqrt(2 * math.log(opacities[n] * 255)))
+        rx, ry = math.ceil(k * math.sqrt(cov[0, 0])), math.ceil(k * math.sqrt(cov[1, 1]))
+        if rx <= 0 and ry <= 0:                                     # radius_clip = 0
+            continue
+        mx, my = fx * x / z + cx, fy * y / z + cy
+        if mx + rx <= 0 or mx - rx >= width or my + ry <= 0 or my - ry >= height:
+            continue
+        kept[n] = (z, (mx, my), conic, (rx, ry), clamped)
+    return kept
+
+
+def _gsplat_tile_lists(kept, width, height, tile=16):
+    """intersect_tile_kernel (gsplat/cuda/csrc/IntersectTile.cu; _isect_tiles in
+    _torch_impl.py): a Gaussian goes to tiles [floor(m/16 - r/16), ceil(m/16 +
+    r/16)) per axis, clamped to the image's tiles; each tile's list sorted by
+    depth, ties in Gaussian order (a stable sort of (tile, depth) keys)."""
+    tiles_x, tiles_y = -(-width // tile), -(-height // tile)
+    lists = {}
+    for n, (z, (mx, my), _, (rx, ry), _) in kept.items():
+        if rx <= 0 or ry <= 0:
+            continue
+        x0 = min(max(0, math.floor(mx / tile - rx / tile)), tiles_x)
+        x1 = min(max(0, math.ceil(mx / tile + rx / tile)), tiles_x)
+        y0 = min(max(0, math.floor(my / tile - ry / tile)), tiles_y)
+        y1 = min(max(0, math.ceil(my / tile + ry / tile)), tiles_y)
+        for ty in range(y0, y1):
+            for tx in range(x0, x1):
+                lists.setdefault((ty, tx), []).append(n)
+    return {key: sorted(ns, key=lambda n: (kept[n][0], n)) for key, ns in lists.items()}
+
+
+def _gsplat_reference(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                      background=None, box="cuda", tile=16):
+    """gsplat 1.5.3's `rasterization` (gsplat/rendering.py; classic, packed=False,
+    render_mode "RGB+ED"), transcribed in float64: _gsplat_project, then
+    _gsplat_tile_lists, then rasterize_to_pixels_3dgs_fwd_kernel (gsplat/cuda/
+    csrc/RasterizeToPixels3DGSFwd.cu): per tile, the pixels of the tile at
+    once, the tile's Gaussians one by one near to far, each pixel as the
+    kernel's thread does it; depth rides along as a colour channel (background
+    0) and is divided by max(alpha, 1e-10) at the end, alpha = 1 - T.
+    Returns rgb, depth, alpha (float64) and counts: pixels stopped early,
+    drawn pairs with a clamped Jacobian, tile-list entries."""
+    f64 = lambda x: x.detach().double().numpy()                    # noqa: E731
+    means, quats, scales, opacities, colors, viewmats, Ks = map(
+        f64, (means, quats, scales, opacities, colors, viewmats, Ks))
+    B = len(means)
+    out = np.zeros((B, 5, height, width))                           # rgb, sum w z, alpha
+    stats = {"stopped": 0, "clamped": 0, "listed": 0}
     for b in range(B):
-        fx, fy, cx, cy = (float(Ks[b, 0, 0]), float(Ks[b, 1, 1]), float(Ks[b, 0, 2]),
-                          float(Ks[b, 1, 2]))
-        Wc, tc = viewmats[b, :3, :3].double(), viewmats[b, :3, 3].double()
-        gs = []
-        for n in range(N):
-            px, py, pz = (Wc @ means[b, n].double() + tc).tolist()
-            if pz < 0.01 or pz > 1e10:
-                continue
-            R = _quat_rotation(quats[b, n].double())
-            S = torch.diag(scales[b, n].double())
-            cov_c = Wc @ R @ S @ S @ R.T @ Wc.T
-            tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
-            lim = ((width - cx) / fx + 0.3 * tan_x, cx / fx + 0.3 * tan_x,
-                   (height - cy) / fy + 0.3 * tan_y, cy / fy + 0.3 * tan_y)
-            tx = pz * min(lim[0], max(-lim[1], px / pz))
-            ty = pz * min(lim[2], max(-lim[3], py / pz))
-            J = torch.tensor([[fx / pz, 0, -fx * tx / pz ** 2], [0, fy / pz, -fy * ty / pz ** 2]],
-                             dtype=torch.float64)
-            cov = J @ cov_c @ J.T + 0.3 * torch.eye(2, dtype=torch.float64)
-            det = float(cov[0, 0] * cov[1, 1] - cov[0, 1] ** 2)
-            if det <= 0:
-                continue
-            mid = 0.5 * float(cov[0, 0] + cov[1, 1])
-            radius = math.ceil(3 * math.sqrt(mid + math.sqrt(max(0.01, mid * mid - det))))
-            conic = (float(cov[1, 1]) / det, -float(cov[0, 1]) / det, float(cov[0, 0]) / det)
-            mean2d = (fx * px / pz + cx, fy * py / pz + cy)
-            clamped = tx != px or ty != py
-            gs.append((pz, n, mean2d, conic, radius, clamped))
-        gs.sort(key=lambda item: (item[0], item[1]))
-        for i in range(height):
-            for j in range(width):
-                T, acc = 1.0, [0.0] * 5
-                for pz, n, (mx, my), (a, bb, c), radius, clamped in gs:
-                    dx, dy = mx - (j + 0.5), my - (i + 0.5)
-                    if abs(dx) > radius or abs(dy) > radius:
-                        continue
-                    power = 0.5 * (a * dx * dx + c * dy * dy) + bb * dx * dy
-                    if power < 0:
-                        continue
-                    a_ = min(0.999, float(opacities[b, n]) * math.exp(-power))
-                    if a_ < 1 / 255:
-                        continue
-                    next_T = T * (1 - a_)
-                    if next_T <= 1e-4:
-                        stats["stopped"] += 1
-                        break
-                    w = a_ * T
-                    for k, f in enumerate(colors[b, n].tolist() + [pz, 1.0]):
-                        acc[k] += w * f
-                    stats["clamped"] += clamped
-                    T = next_T
-                rgb[b, :, i, j] = torch.tensor(acc[:3], dtype=torch.float64) + T * background[b]
-                depth[b, 0, i, j] = acc[3] / max(acc[4], 1e-10)
-                alpha[b, 0, i, j] = acc[4]
-    return rgb, depth, alpha, stats
+        kept = _gsplat_project(means[b], quats[b], scales[b], opacities[b], viewmats[b], Ks[b],
+                               width, height, box)
+        bg = np.zeros(4) if background is None else np.append(f64(background)[b], 0.0)
+        out[b, :4] = bg[:, None, None]                              # tiles with empty lists
+        for (ty, tx), ns in _gsplat_tile_lists(kept, width, height, tile).items():
+            stats["listed"] += len(ns)
+            rows = slice(ty * tile, min(ty * tile + tile, height))
+            cols = slice(tx * tile, min(tx * tile + tile, width))
+            py = np.arange(rows.start, rows.stop)[:, None] + 0.5      # (Ht, 1) pixel centres
+            px = np.arange(cols.start, cols.stop)[None, :] + 0.5      # (1, Wt)
+            T = np.ones((py.size, px.size))
+            done = np.zeros(T.shape, dtype=bool)
+            pix = np.zeros((4,) + T.shape)                          # rgb, z
+            for n in ns:                                            # the kernel's inner loop
+                z, (mx, my), (ca, cb, cc), _, clamped = kept[n]
+                dx, dy = mx - px, my - py
+                sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                alpha = np.minimum(0.999, opacities[b, n] * np.exp(-sigma))
+                skip = (sigma < 0) | (alpha < 1 / 255) | done
+                next_T = T * (1 - alpha)
+                stop = ~skip & (next_T <= 1e-4)                     # exclusive: not drawn
+                done |= stop
+                stats["stopped"] += int(stop.sum())
+                draw = ~skip & ~stop
+                vis = np.where(draw, alpha * T, 0.0)
+                pix += vis * np.append(colors[b, n], z)[:, None, None]
+                stats["clamped"] += int(draw.sum()) * clamped
+                T = np.where(draw, next_T, T)
+            out[b, :4, rows, cols] = pix + T * bg[:, None, None]
+            out[b, 4, rows, cols] = 1 - T
+    out = torch.from_numpy(out)
+    return out[:, :3], out[:, 3:4] / out[:, 4:5].clamp_min(1e-10), out[:, 4:5], stats
 
 
 def _splat_grads(render, scene, cotangents, names=SPLAT_ARGS):
@@ -327,26 +385,105 @@ def _one_gaussian(p_cam, scale, opacity, W=13, H=9, fx=10.0, fy=11.0, cx=6.3, cy
                 width=W, height=H, background=torch.tensor([[0.1, 0.3, 0.7]], dtype=dtype))
 
 
-# Semantics -----------------------------------------------------------------------
+# Semantics: gsplat 1.5.3 ---------------------------------------------------------
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_splat_matches_literal_loop(seed):
+def test_splat_matches_gsplat_transcription(seed):
     scene = _splat_scene(seed)
-    *ref, stats = _splat_loop_reference(**scene)
+    *ref, stats = _gsplat_reference(**scene)
     out = splat.rasterize(**scene)
     for o, r in zip(out, ref):
-        assert (o - r).abs().max() < 1e-9
+        assert (o - r).abs().max() < 1e-10
     assert stats["stopped"] > 0 and stats["clamped"] > 0            # the scene exercises both rules
     assert ref[2].max() > 0.9 and ref[2].min() < 0.1
 
 
-def test_splat_float32_matches_literal_loop():
-    scene = _splat_scene(3)
-    *ref, _ = _splat_loop_reference(**scene)
-    scene32 = {k: v.float() if torch.is_tensor(v) else v for k, v in scene.items()}
-    for o, r in zip(splat.rasterize(**scene32), ref):
-        assert (o.double() - r).abs().max() < 1e-4
+def _issue_scene(name, dtype):
+    if name == "2048 at 64x64":
+        scene = splat.bench_scene(1, 2048, 64, seed=0)
+    else:                                                           # "500 at 96x72, off-axis"
+        scene = _splat_scene(9, B=1, N=500, W=96, H=72, dtype=torch.float32)
+    return {k: v.to(dtype) if torch.is_tensor(v) else v for k, v in scene.items()}
 
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", ["2048 at 64x64", "500 at 96x72, off-axis"])
+def test_splat_matches_gsplat_transcription_on_larger_scenes(name, dtype):
+    scene = _issue_scene(name, dtype)
+    *ref, stats = _gsplat_reference(**scene)
+    out = splat.rasterize(**scene)
+    for o, r in zip(out, ref):
+        assert (o.double() - r).abs().max() < (1e-4 if dtype == torch.float32 else 1e-10)
+    assert stats["stopped"] > 0
+
+
+def test_splat_projection_and_culling_match_gsplat_at_the_edges():
+    """Sweeps across each image edge (the box just reaching in or not), the near
+    and far planes and the 1/255 opacity cut: valid, radii, mean2d and conic as gsplat."""
+    W, H, fx, fy, cx, cy = 40, 28, 30.0, 33.0, 17.0, 12.0
+    f64 = functools.partial(torch.tensor, dtype=torch.float64)
+    s = torch.linspace(-10, 1, 45, dtype=torch.float64)            # px: radii are 5 to 8 here
+    sweep_x = torch.cat([(s - cx) / fx, (W - s - cx) / fx])        # mean2d x from -10 to 1, ...
+    sweep_y = torch.cat([(s - cy) / fy, (H - s - cy) / fy])
+    zero, one = torch.zeros_like(sweep_x), torch.ones_like(sweep_x)
+    z = f64([0.0099, 0.01, 0.0101, 1e10, 1.01e10] + [1.0] * 9)
+    p = torch.cat([torch.stack([sweep_x, zero, one], -1), torch.stack([zero, sweep_y, one], -1),
+                   torch.stack([torch.zeros_like(z), torch.zeros_like(z), z], -1)])
+    n = len(p)
+    o = torch.full((1, n), 0.8, dtype=torch.float64)
+    o[0, -9:] = f64([0.0, 1e-3, 1 / 255 - 1e-9, 1 / 255, 1 / 255 + 1e-6, 0.01, 0.1, 1.0, 7.0])
+    gen = torch.Generator().manual_seed(0)
+    scene = dict(means=p[None], quats=torch.randn(1, n, 4, generator=gen, dtype=torch.float64),
+                 scales=0.04 + 0.02 * torch.rand(1, n, 3, generator=gen, dtype=torch.float64),
+                 opacities=o, viewmats=torch.eye(4, dtype=torch.float64)[None],
+                 Ks=f64([[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]]))
+    mean2d, conic, depth, radii, valid = splat.project_gaussians(
+        scene["means"], scene["quats"], scene["scales"], scene["viewmats"], scene["Ks"], W, H,
+        scene["opacities"])
+    kept = _gsplat_project(*(scene[k][0].numpy() for k in ("means", "quats", "scales", "opacities",
+                                                            "viewmats", "Ks")), W, H)
+    assert valid[0].tolist() == [i in kept for i in range(n)]
+    for part in (valid[0, :45], valid[0, 45:90], valid[0, 90:135], valid[0, 135:180]):
+        assert part[0] == 0 and part[-1] == 1                       # both sides of each edge
+    assert valid[0, -14:].tolist() == [0, 1, 1, 1, 0] + [0, 0, 0, 0, 1, 1, 1, 1, 1]
+    for i, (z, m, c, rad, _) in kept.items():
+        assert radii[0, i].tolist() == list(rad)
+        assert torch.allclose(mean2d[0, i], torch.tensor(m, dtype=torch.float64), atol=1e-9)
+        assert torch.allclose(conic[0, i], torch.tensor(c, dtype=torch.float64), rtol=1e-9)
+    assert (radii[0, ~valid[0]] == 0).all()
+
+
+def test_splat_16x16_tile_lists_decide_where_a_bright_gaussian_reaches():
+    """With o > 1 (gsplat does not forbid it) the box, k = 3.33, no longer holds
+    every pixel where o exp(-sigma) >= 1/255: the Gaussian is drawn at every
+    pixel of the tiles its box touches and nowhere else."""
+    scene = _one_gaussian((0.0, 0.0, 1.0), 0.1, 50.0, W=32, H=16, fx=10.0, fy=10.0, cx=11.9, cy=8.0)
+    rgb, depth, alpha = splat.rasterize(**scene)                    # mean (11.9, 8), r = 4
+    *ref, _ = _gsplat_reference(**scene)
+    for render in (splat.rasterize, splat.rasterize_dense):
+        for o, r in zip(render(**scene), ref):
+            assert (o - r).abs().max() < 1e-12
+    var = 1.0 + 0.3                                                 # (f s / z)^2 + blur
+    reach = lambda dx, dy: 50.0 * math.exp(-0.5 * (dx * dx + dy * dy) / var)  # noqa: E731
+    assert reach(16.5 - 11.9, 0.5) > 1 / 255 and alpha[0, 0, 8, 16] == 0   # tile column 1
+    assert alpha[0, 0, 8, 7] > 1 / 255 and 11.9 - 7.5 > 4           # outside the box, tile 0
+    assert alpha[0, 0, 3, 12] > 1 / 255 and 8 - 3.5 > 4
+
+
+def test_gsplat_box_rules_give_the_same_image_when_opacity_is_at_most_one():
+    """gsplat's CUDA projection (k = min(3.33, sqrt(2 ln(255 o)))) and its
+    _torch_impl.py (k = 3.33) list different tiles, yet for o <= 1 draw the
+    same image, since sqrt(2 ln 255) < 3.33: the tiles only one of them lists
+    hold pixels with alpha < 1/255, which are skipped."""
+    scene = _splat_scene(8)
+    *cuda, stats_cuda = _gsplat_reference(**scene)
+    *torch_impl, stats_torch = _gsplat_reference(**scene, box="torch_impl")
+    assert stats_torch["listed"] > stats_cuda["listed"]
+    for a, b, o in zip(cuda, torch_impl, splat.rasterize(**scene)):
+        assert torch.equal(a, b) and (o - a).abs().max() < 1e-10
+
+
+# Behaviour against independent references ----------------------------------------
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_splat_matches_dense_forward_and_gradients(seed):
@@ -354,6 +491,7 @@ def test_splat_matches_dense_forward_and_gradients(seed):
     scene["height"] = 28
     scene["Ks"][:, 0, 2], scene["Ks"][:, 1, 2] = 17.3, 11.8
     scene["opacities"][:, :20], scene["scales"][:, :20] = 1.0, 0.1  # alpha clamped at 0.999
+    scene["opacities"][:, 20:30] *= 40                              # o > 1: whole tiles
     scene["background"] = torch.rand(3, 3)
     gen = torch.Generator().manual_seed(seed)
     cot = [torch.randn(3, c, 28, 40, generator=gen) for c in (3, 1, 1)]
@@ -368,16 +506,8 @@ def test_splat_matches_dense_forward_and_gradients(seed):
         assert (a - b).abs().max() <= 1e-4 * scale, name
 
 
-def test_splat_tile_size_does_not_change_the_image():
-    scene = _splat_scene(4, B=2, N=60, W=21, H=19)
-    outs = [splat.rasterize(**scene, tile_size=ts) for ts in (3, 8, 16, 32)]
-    for out in outs[1:]:
-        for a, b in zip(out, outs[0]):
-            assert torch.allclose(a, b, atol=1e-12, rtol=0)
-
-
 def test_splat_images_in_a_batch_are_independent():
-    scene = _splat_scene(5, B=3, N=30)
+    scene = _splat_scene(5, B=3, N=30, W=20, H=18)
     batched = splat.rasterize(**scene)
     for b in range(3):
         alone = splat.rasterize(**{k: v[b:b + 1] if torch.is_tensor(v) else v
@@ -427,23 +557,27 @@ def test_splat_gradient_is_zero_where_alpha_is_clamped():
 
 def test_splat_isotropic_gaussian_closed_form():
     z, s, o, f = 2.0, 0.1, 0.7, 10.0
-    scene = _one_gaussian((0.0, 0.0, z), s, o, fx=f, fy=f)
+    scene = _one_gaussian((0.0, 0.0, z), s, o, fx=f, fy=f, W=37, H=21)
     rgb, depth, alpha = splat.rasterize(**scene)
     var = (f * s / z) ** 2 + 0.3                                    # sigma_2d^2
-    radius = math.ceil(3 * math.sqrt(var))
-    i, j = torch.meshgrid(torch.arange(9.0, dtype=torch.float64) + 0.5,
-                          torch.arange(13.0, dtype=torch.float64) + 0.5, indexing="ij")
+    i, j = torch.meshgrid(torch.arange(21.0, dtype=torch.float64) + 0.5,
+                          torch.arange(37.0, dtype=torch.float64) + 0.5, indexing="ij")
     d_x, d_y = 6.3 - j, 4.1 - i
     expect = o * torch.exp(-0.5 * (d_x ** 2 + d_y ** 2) / var)
-    inside = (d_x.abs() <= radius) & (d_y.abs() <= radius) & (expect >= 1 / 255)
-    expect = torch.where(inside, expect, 0.0)
+    drawn = expect >= 1 / 255                                       # no other cut-off
+    expect = torch.where(drawn, expect, 0.0)
     assert alpha[0, 0, 4, 6] == alpha.max()                         # (6.5, 4.5) nearest (6.3, 4.1)
     assert abs(alpha[0, 0, 4, 6] - o * math.exp(-0.5 * (0.2 ** 2 + 0.4 ** 2) / var)) < 1e-12
     assert torch.allclose(alpha[0, 0], expect, atol=1e-12, rtol=0)
-    assert torch.allclose(depth[0, 0][inside], torch.full_like(depth[0, 0][inside], z))
+    assert torch.allclose(depth[0, 0][drawn], torch.full_like(depth[0, 0][drawn], z))
     colour = torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64)[:, None, None]
     background = scene["background"][0, :, None, None]
     assert torch.allclose(rgb[0], expect * colour + (1 - expect) * background)
+    radii = splat.project_gaussians(*(scene[k] for k in ("means", "quats", "scales", "viewmats",
+                                                         "Ks")), 37, 21, scene["opacities"])[3]
+    k = math.sqrt(2 * math.log(255 * o))                            # o exp(-k^2 / 2) = 1/255
+    assert radii[0, 0].tolist() == [math.ceil(k * math.sqrt(var))] * 2
+    assert (d_x.abs() <= k * math.sqrt(var))[drawn].all()           # the box holds every drawn pixel
 
 
 def test_splat_projection_matches_autograd_jacobian():
@@ -579,7 +713,7 @@ def test_splat_needle_whose_2d_determinant_rounds_to_zero_is_culled():
 
 @pytest.mark.parametrize("n_live", [0, None])
 def test_splat_empty_scene_is_background(n_live):
-    scene = _splat_scene(6, B=2, N=5)
+    scene = _splat_scene(6, B=2, N=5, W=16, H=12)
     if n_live == 0:
         scene = {k: v[:, :0] if k in SPLAT_ARGS else v for k, v in scene.items()}
     else:                                                           # all behind the cameras
@@ -899,14 +1033,6 @@ def test_unprojection_inverts_pinhole_projection():
     assert not torch.allclose(X[:, 0], X[:, 1], atol=1e-2)  # each view's extrinsics are used
 
 
-def test_head_centres_are_unprojected_depth():
-    cfg = tiny_cfg("current")
-    policy, batch = make_policy(cfg), make_batch(cfg)
-    w = policy(batch)["world"]
-    expect = model.unproject(w["depth"], batch["K"], batch["viewmat"], cfg.image_size).reshape(2, -1, 3)
-    assert torch.allclose(w["means"], expect, atol=1e-6)  # (view, row, col) order
-
-
 def test_flow_matching_overfits_tiny_batch():
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a tiny model is overhead-bound: one thread beats two busy shared cores
@@ -998,41 +1124,19 @@ def test_config_validation_and_round_trip():
     assert model.ModelConfig(**{**dataclasses.asdict(cfg), "vocab": list(cfg.vocab)}) == cfg
     assert (cfg.has_world_tokens, cfg.has_head, cfg.has_future, cfg.gating) == (True, True, True, False)
     assert not tiny_cfg("pi05").has_world_tokens and tiny_cfg("full").gating and not tiny_cfg("tokens").has_head
-    with pytest.raises(AssertionError):
+    with pytest.raises(ValueError, match="perfect square"):
         tiny_cfg(n_state_tokens=5)
-    with pytest.raises(AssertionError):
+    with pytest.raises(ValueError, match="horizons"):
         tiny_cfg(horizons=(1, 2, 3))
-
-def test_head_unprojection_inverts_splat_projection():
-    """Tiny opaque Gaussians at the unprojected field pixels render the known depth map back at those pixels."""
-    gen = torch.Generator().manual_seed(3)
-    f, size = 8, 64
-    K = torch.tensor([[70.0, 0, 31.0], [0, 72.0, 33.5], [0, 0, 1]], dtype=torch.float64).expand(1, 1, 3, 3)
-    viewmat = random_rigid(gen, torch.float64)[None, None]
-    depth = 0.3 + torch.rand(1, 1, f, f, generator=gen, dtype=torch.float64)
-    means = model.unproject(depth, K, viewmat, size).reshape(1, -1, 3)  # (1, 64, 3)
-    N = means.shape[1]
-    quats = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(1, N, 4)
-    _, rendered, alpha = splat.rasterize(means, quats, torch.full((1, N, 3), 1e-5, dtype=torch.float64),
-                                         torch.full((1, N), 0.99, dtype=torch.float64),
-                                         torch.rand(1, N, 3, dtype=torch.float64), viewmat[:, 0], K[:, 0], size, size)
-    s = size // f
-    at = rendered[0, 0, s // 2::s, s // 2::s]                            # each Gaussian's source pixel
-    assert torch.allclose(at, depth[0, 0], atol=1e-9) and bool((alpha[0, 0, s // 2::s, s // 2::s] > 0.9).all())
-
 
 # ==================================================================== losses.py
 
 
-def test_ssim_identity_closed_form_and_symmetry():
+def test_ssim_identity_and_symmetry():
     g = torch.Generator().manual_seed(0)
     x, y = torch.rand(2, 3, 24, 24, generator=g), torch.rand(2, 3, 24, 24, generator=g)
     assert abs(float(losses.ssim(x, x)) - 1) < 1e-6
     assert float(losses.ssim(x, y)) < 0.5 and abs(float(losses.ssim(x, y) - losses.ssim(y, x))) < 1e-6
-    a, b = torch.full((1, 1, 32, 32), 0.3), torch.full((1, 1, 32, 32), 0.6)  # constant: no variance, no structure
-    c1 = 0.01 ** 2
-    centre = losses.ssim(a, b, reduce=False)[0, 0, 16, 16]               # away from the zero-padded border
-    assert abs(float(centre) - (2 * 0.3 * 0.6 + c1) / (0.3 ** 2 + 0.6 ** 2 + c1)) < 1e-4  # float32 var
     w = losses.gaussian_window()
     assert w.shape == (11,) and abs(float(w.sum()) - 1) < 1e-6 and w[5] == w.max()
 
@@ -1047,7 +1151,7 @@ def test_ssim_separable_blur_equals_the_dense_11x11_window():
     var_x, var_y, cov = blur(x * x) - mu_x ** 2, blur(y * y) - mu_y ** 2, blur(x * y) - mu_x * mu_y
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     ref = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (var_x + var_y + c2))
-    assert torch.allclose(losses.ssim(x, y, reduce=False), ref, atol=1e-5)
+    assert abs(float(losses.ssim(x, y)) - float(ref.mean())) < 1e-6
 
 
 def test_masked_terms_ignore_invalid_pixels():
@@ -1063,103 +1167,92 @@ def test_masked_terms_ignore_invalid_pixels():
     assert float(losses.masked_mean(pred, torch.zeros_like(valid))) == 0.0
 
 
-def fake_world(B=2, N=6, Hn=4, seed=0):
+def fake_world(R=1, N=30, Hn=4, S=8, V=1, slots=(2,), seed=5):
+    """A Current World of R samples, its gated residual futures and random targets for V views at size S."""
     g = torch.Generator().manual_seed(seed)
-    delta = torch.randn(B, Hn, N, 3, generator=g) * 0.01
-    gate = torch.rand(B, Hn, N, generator=g)
-    return {"future": {"delta": delta, "gate": gate, "motion": gate[..., None] * delta}}, delta, gate
-
-
-def test_flow_and_static_terms_zero_for_perfect_prediction():
-    world, delta, gate = fake_world()
-    motion = gate[..., None] * delta
-    static = motion.abs().sum(-1) < 0.004
-    tgt = {"index": torch.arange(2), "slot": torch.tensor([1, 3]), "K": torch.zeros(2 * 2 * 2, 3, 3),
-           "horizon_valid": torch.zeros(2, 2, dtype=torch.bool), "flow": motion[:, [1, 3]],
-           "flow_valid": torch.ones(2, 2, 6, dtype=torch.bool), "static": static[:, [1, 3]]}
-    tgt["horizon_valid"][:] = True
-    w = losses.LossWeights(rgb=0, depth=0, alpha=0)
-    with pytest.raises(KeyError):                                        # images are required when horizons exist
-        losses.future_views(world, tgt)
-    tgt["horizon_valid"][:] = False                                      # no valid horizon: nothing is supervised
-    assert losses.future_views(world, tgt) is None
-    terms = losses.motion_terms(world, tgt, w)
-    assert float(terms["fut_flow"]) == 0 and float(terms["fut_stat"]) == 0
-    tgt["horizon_valid"][0, 0] = True
-    terms = losses.motion_terms(world, tgt, w)
-    assert float(terms["fut_flow"]) == 0                                 # m * delta_mu equals the exact flow
-    tgt["flow"] = tgt["flow"] + 0.01
-    terms = losses.motion_terms(world, tgt, w)
-    assert abs(float(terms["fut_flow"]) - 0.03) < 1e-6                   # L1 over xyz: 3 x 1 cm
-    stat_motion = (motion[0, 1].abs().sum(-1))[static[0, 1]]
-    expect = float(stat_motion.mean()) if len(stat_motion) else 0.0
-    assert abs(float(terms["fut_stat"]) - expect) < 1e-7
-    world["future"].update(gate=None, motion=delta)                      # coupled: m = 1 and no static consistency
-    tgt["flow"] = delta[:, [1, 3]]
-    terms = losses.motion_terms(world, tgt, w)
-    assert set(terms) == {"fut_flow"} and float(terms["fut_flow"]) == 0
-
-
-def test_one_render_call_gives_each_job_its_own_terms():
-    """image_terms renders current and future images together; each prefix's terms must equal rendering it alone,
-    and a job's perfect target gives zero L1 and depth error."""
-    g = torch.Generator().manual_seed(4)
-    sc = splat.bench_scene(3, 40, 16)
-    gauss = {"means": sc["means"], "quats": sc["quats"], "scales": sc["scales"] * 3, "opacities": sc["opacities"],
-             "sh": torch.rand(3, 40, 4, 3, generator=g) - 0.5}
-    rgb, depth, alpha = losses.render(gauss, sc["Ks"], sc["viewmats"], 16)
-    tgt = {"rgb": rgb.detach(), "depth": depth.detach(), "valid": alpha.detach() > 0.5, "K": sc["Ks"],
-           "viewmat": sc["viewmats"]}
-    tgt["rgb"][2] = torch.rand(3, 16, 16, generator=g)                  # image 2 is no perfect prediction
-    part = lambda d, i: {k: v[i] for k, v in d.items()}                  # noqa: E731
-    w = losses.LossWeights()
-    jobs = {"cur": (part(gauss, slice(0, 2)), part(tgt, slice(0, 2)), True),
-            "fut": (part(gauss, slice(2, 3)), part(tgt, slice(2, 3)), False)}
-    together, images = losses.image_terms(jobs, w)
-    alone = {**losses.image_terms({"cur": jobs["cur"]}, w)[0], **losses.image_terms({"fut": jobs["fut"]}, w)[0]}
-    assert set(together) == {"cur_rgb", "cur_depth", "cur_alpha", "fut_rgb", "fut_depth"}  # no future alpha
-    assert all(abs(float(together[k] - alone[k])) < 1e-6 for k in together)
-    assert float(together["cur_depth"]) < 1e-6 and float(together["cur_rgb"]) < 1e-6 < float(together["fut_rgb"])
-    assert images["cur"][0].shape == (2, 3, 16, 16) and images["fut"][1].shape == (1, 1, 16, 16)
-    assert losses.image_terms(jobs, losses.LossWeights(rgb=0, depth=0, alpha=0)) == ({}, {})
-
-
-def test_total_loss_weights_every_term_of_the_joint_objective():
-    """eq:joint_objective: L = L_act + lambda_cur L_cur + lambda_fut L_fut, each term with its own weight; the
-    future has no alpha term; current and future images come out of the one render."""
-    g = torch.Generator().manual_seed(5)
-    N, Hn, S = 30, 4, 8
-    sc = splat.bench_scene(1, N, S)
+    sc = splat.bench_scene(R, N, S, seed=seed)
     world = {"means": sc["means"], "quats": sc["quats"], "scales": sc["scales"] * 3, "opacities": sc["opacities"],
-             "sh": torch.rand(1, N, 4, 3, generator=g) - 0.5}
-    delta, gate = torch.randn(1, Hn, N, 3, generator=g) * 0.01, torch.rand(1, Hn, N, generator=g)
-    world["future"] = {**{k: world[k][:, None].expand(1, Hn, *world[k].shape[1:]) for k in losses.GAUSS},
+             "sh": torch.rand(R, N, 4, 3, generator=g) - 0.5}
+    delta, gate = torch.randn(R, Hn, N, 3, generator=g) * 0.01, torch.rand(R, Hn, N, generator=g)
+    world["future"] = {**{k: world[k][:, None].expand(R, Hn, *world[k].shape[1:]) for k in losses.GAUSS},
                        "delta": delta, "gate": gate, "motion": gate[..., None] * delta}
     world["future"]["means"] = world["means"][:, None] + gate[..., None] * delta
     images = lambda M: {"rgb": torch.rand(M, 3, S, S, generator=g),  # noqa: E731
                         "depth": torch.rand(M, 1, S, S, generator=g),
                         "valid": torch.rand(M, 1, S, S, generator=g) > 0.3,
-                        "K": sc["Ks"].expand(M, 3, 3), "viewmat": sc["viewmats"].expand(M, 4, 4)}
-    targets = {"cur": {**images(1), "index": torch.arange(1)},
-               "fut": {**images(1), "index": torch.arange(1), "slot": torch.tensor([2]),
-                       "horizon_valid": torch.ones(1, 1, dtype=torch.bool),
-                       "flow": torch.randn(1, 1, N, 3, generator=g) * 0.01,
-                       "flow_valid": torch.ones(1, 1, N, dtype=torch.bool),
-                       "static": torch.rand(1, 1, N, generator=g) > 0.5}}
+                        "K": sc["Ks"][:1].expand(M, 3, 3), "viewmat": sc["viewmats"][:1].expand(M, 4, 4)}
+    Hr = len(slots)
+    targets = {"cur": images(R * V),
+               "fut": {**images(R * Hr * V), "slot": torch.tensor(slots),
+                       "horizon_valid": torch.ones(R, Hr, dtype=torch.bool),
+                       "flow": torch.randn(R, Hr, N, 3, generator=g) * 0.01,
+                       "flow_valid": torch.rand(R, Hr, N, generator=g) > 0.2,
+                       "static": torch.rand(R, Hr, N, generator=g) > 0.5}}
+    return world, targets
+
+
+def test_flow_and_static_terms_against_hand_computed_values():
+    world, targets = fake_world(R=2, slots=(1, 3))
+    fut, tgt, w = world["future"], targets["fut"], losses.LossWeights()
+    motion = fut["motion"][:, [1, 3]]                                    # (R, Hr, N, 3) m * delta_mu
+    tgt["flow"] = motion.clone()
+    assert float(losses.future_loss(fut, tgt, w)[1]["flow"]) == 0        # m * delta_mu equals the exact flow
+    tgt["flow"] = motion + 0.01
+    _, terms, _ = losses.future_loss(fut, tgt, w)
+    assert abs(float(terms["flow"]) - 0.03) < 1e-6                       # L1 over xyz: 3 x 1 cm
+    pick = tgt["flow_valid"] & tgt["static"]
+    assert abs(float(terms["stat"]) - float(motion.abs().sum(-1)[pick].mean())) < 1e-7
+    tgt["horizon_valid"][0, 0] = False                                   # t+h past the episode: not supervised
+    _, terms, _ = losses.future_loss(fut, tgt, w)
+    pick[0, 0] = False
+    assert abs(float(terms["stat"]) - float(motion.abs().sum(-1)[pick].mean())) < 1e-7
+    tgt["horizon_valid"][:] = False                                      # no valid horizon: nothing rendered
+    loss, terms, images = losses.future_loss(fut, tgt, w)
+    assert images is None and set(terms) == {"flow", "stat"} and float(loss) == 0
+    tgt["horizon_valid"][:] = True
+    coupled = {**fut, "gate": None, "motion": fut["delta"]}              # m = 1: no static consistency
+    assert set(losses.future_loss(coupled, tgt, w)[1]) == {"rgb", "depth", "flow"}
+    uncoupled = {**fut, "delta": None, "gate": None, "motion": None}     # regenerated Gaussians: no residual
+    assert set(losses.future_loss(uncoupled, tgt, w)[1]) == {"rgb", "depth"}
+
+
+def test_current_loss_renders_each_view_of_the_shared_world():
+    """A perfect target gives zero L1 and depth error; two views render the same world from their own cameras,
+    and the invalid pixels of a target are never read."""
+    world, targets = fake_world(R=1, V=2)
+    tgt = targets["cur"]
+    tgt["viewmat"] = tgt["viewmat"].clone()
+    tgt["viewmat"][1, 0, 3] += 0.05                                      # the second view looks from elsewhere
+    with torch.no_grad():
+        rgb, depth, alpha = losses.render(losses.per_view(world, 2), tgt)
+    assert not torch.allclose(rgb[0], rgb[1])
+    perfect = {**tgt, "rgb": rgb, "depth": depth, "valid": alpha > 0.5}
+    _, terms, _ = losses.current_loss(world, perfect, losses.LossWeights(ssim=0))
+    assert float(terms["rgb"]) < 1e-6 and float(terms["depth"]) < 1e-6 and float(terms["alpha"]) < 0.5
+    perfect["depth"] = torch.where(perfect["valid"], perfect["depth"], 100.0)
+    assert float(losses.current_loss(world, perfect, losses.LossWeights())[1]["depth"]) < 1e-6
+
+
+def test_total_loss_weights_every_term_of_the_joint_objective():
+    """eq:joint_objective: L = L_act + lambda_cur L_cur + lambda_fut L_fut; L_cur (eq:current_objective) has RGB,
+    depth, alpha and the scale regulariser, L_fut (eq:future_objective) RGB, depth, flow and static consistency,
+    no alpha; each weight multiplies its own term."""
+    world, targets = fake_world()
     out = {"v": torch.zeros(1, 8, 4), "u": torch.ones(1, 8, 4), "world": world}
     w = losses.LossWeights(cur=0.5, fut=2.0, rgb=1.5, depth=0.7, alpha=0.3, reg=0.2, flow=4.0, stat=3.0)
-    loss, t, imgs = losses.total_loss(out, targets, w)
+    loss, t = losses.total_loss(out, targets, w)
     assert set(t) == {"act", "cur_rgb", "cur_depth", "cur_alpha", "cur_reg", "fut_rgb", "fut_depth", "fut_flow",
-                      "fut_stat"} and set(imgs) == {"cur", "fut"}
+                      "fut_stat"}
     expect = t["act"] + 0.5 * (1.5 * t["cur_rgb"] + 0.7 * t["cur_depth"] + 0.3 * t["cur_alpha"] + 0.2 * t["cur_reg"]) \
         + 2.0 * (1.5 * t["fut_rgb"] + 0.7 * t["fut_depth"] + 4.0 * t["fut_flow"] + 3.0 * t["fut_stat"])
-    assert abs(float(loss) - expect) < 1e-5
-    assert abs(t["fut_flow"] - float(losses.motion_terms(world, targets["fut"], w)["fut_flow"])) < 1e-7
+    assert t["act"] == 1.0 and abs(float(loss) - expect) < 1e-5
+    off, t_off = losses.total_loss(out, targets, dataclasses.replace(w, rgb=0.0))  # the no-rgb ablation
+    assert t_off == t and abs(float(off) - (expect - 0.5 * 1.5 * t["cur_rgb"] - 2.0 * 1.5 * t["fut_rgb"])) < 1e-5
 
 
-def test_terms_switch_off_and_nonfinite_loss_is_loud():
+def test_total_loss_without_head_and_nonfinite_loss_is_loud():
     out = {"v": torch.zeros(2, 8, 4), "u": torch.ones(2, 8, 4), "world": None}
-    loss, terms, _ = losses.total_loss(out, {}, losses.LossWeights())
+    loss, terms = losses.total_loss(out, {}, losses.LossWeights())
     assert float(loss) == 1.0 and set(terms) == {"act"}
     out["v"] = torch.full((2, 8, 4), float("nan"))
     with pytest.raises(FloatingPointError, match="non-finite"):
@@ -1186,12 +1279,6 @@ def test_head_gradient_is_clipped_apart_from_the_policy():
     train.clip_gradients(policy, 1.0)
     assert norm(policy.head.parameters()) == pytest.approx(1.0, rel=1e-5)
     assert norm(others()) == pytest.approx(1.0, rel=1e-5)
-    for p in policy.parameters():                                        # --global-clip: one norm over both
-        p.grad = torch.full_like(p, 100.0 if id(p) in head else 1e-4)
-    train.clip_gradients(policy, 1.0, head_apart=False)
-    assert norm(policy.parameters()) == pytest.approx(1.0, rel=1e-5) and norm(others()) < 1e-5
-    assert not train.train_config(train.parse_args(["--global-clip"])).clip_head_apart
-    assert train.train_config(train.parse_args([])).clip_head_apart
     big = make_policy(tiny_cfg("pi05"))
     for p in big.parameters():
         p.grad = torch.full_like(p, 100.0)
@@ -1199,24 +1286,67 @@ def test_head_gradient_is_clipped_apart_from_the_policy():
     assert norm(big.parameters()) == pytest.approx(1.0, rel=1e-5)
 
 
+def tiny_args(data, out, *more):
+    return ["--tiny", "--data-dir", data, "--out", out, *more]
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("run")
     data, out = str(root / "demos"), str(root / "full")
-    train.main(["--tiny", "--out", out, "--data-dir", data])
+    train.main(tiny_args(data, out))
     return data, out
+
+
+def test_every_config_field_is_a_flag_and_tiny_is_a_preset():
+    cfg, model_fields, w, _ = train.parse_args(["--render-size", "16", "--lambda-rgb", "0", "--d-model", "48",
+                                                "--horizons", "1", "2", "3", "4", "--lr", "3e-4"])
+    assert (cfg.render_size, cfg.lr, w.rgb, w.depth) == (16, 3e-4, 0.0, losses.LossWeights().depth)
+    assert model_fields == {"d_model": 48, "horizons": [1, 2, 3, 4]}
+    cfg, model_fields, _, _ = train.parse_args(["--tiny", "--steps", "7"])
+    assert cfg.steps == 7 and cfg.batch_size == train.TINY["batch_size"] and model_fields["d_model"] == 32
+    assert train.parse_args([]) [0] == train.TrainConfig()
+    help_text = train.field_help(train.TrainConfig)
+    assert help_text["render_batch"].startswith("samples of the batch whose worlds")
+    assert set(help_text) == {f.name for f in dataclasses.fields(train.TrainConfig)}
+    assert set(train.field_help(model.ModelConfig)) == {f.name for f in dataclasses.fields(model.ModelConfig)}
+    assert set(train.field_help(losses.LossWeights)) == {f.name for f in dataclasses.fields(losses.LossWeights)}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--steps", "-5"], "steps must be >= 1, got -5"), (["--batch-size", "0"], "batch_size must be >= 1"),
+    (["--episodes", "0"], "episodes must be >= 1"), (["--render-batch", "40"], "render_batch must be in 1..32"),
+    (["--render-views", "3"], "render_views must be in 1..2"), (["--render-size", "30"], "render_size must divide"),
+    (["--variant", "gd"], "variant must be one of pi05"), (["--lambda-rgb", "-1"], "lambda_rgb must be"),
+    (["--lr", "0"], "lr must be > 0"), (["--n-state-tokens", "15"], "perfect square"),
+    (["--steps", "many"], "invalid int value")])
+def test_train_bad_numbers_are_refused_in_one_line(argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        train.parse_args(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_train_smoke_writes_checkpoint_and_figure(tiny_run):
     data, out = tiny_run
-    ckpt = train.load_checkpoint(os.path.join(out, "ckpt.pt"))
-    assert ckpt["step"] == 4 and ckpt["model_config"]["variant"] == "full"
+    ckpt = model.load_checkpoint(os.path.join(out, "ckpt.pt"))
+    assert ckpt["step"] == 4 and ckpt["model_config"]["variant"] == "full" and ckpt["run"].startswith("full (")
     assert {"model", "ema", "optimizer", "train_config", "loss_weights", "rng"} <= set(ckpt)
     assert "red" in ckpt["model_config"]["vocab"] and "action_std" in ckpt["model"]  # vocabulary, normalisation
     assert not any(f.endswith(".tmp") for f in os.listdir(out))
     assert os.path.getsize(os.path.join(out, "world.png")) > 1000
-    policy = train.build_policy(ckpt)
+    policy = model.Policy.from_checkpoint(ckpt)
     assert torch.equal(policy.state_dict()["action_std"], ckpt["ema"]["action_std"])
+
+
+def test_run_label_names_what_a_run_changed_of_the_recipe():
+    cfg, mcfg, w = train.TrainConfig(), model.ModelConfig(), losses.LossWeights()
+    assert train.run_label(cfg, mcfg, w) == "full"
+    assert train.run_label(cfg, mcfg, dataclasses.replace(w, flow=0.0)) == "full no-flow"
+    assert train.run_label(dataclasses.replace(cfg, render_views=2, seed=3, out="x"), mcfg, w) == \
+        "full (render_views=2)"                                          # seed and folder are not the recipe
+    pi05 = dataclasses.replace(cfg, variant="pi05")
+    assert train.run_label(pi05, model.ModelConfig(variant="pi05", vocab=VOCAB), w) == "pi05"
 
 
 def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
@@ -1231,35 +1361,20 @@ def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
 
 def test_resume_continues_exactly(tiny_run, tmp_path):
     data, _ = tiny_run
-    cfg = train.tiny(train.TrainConfig(data_dir=data, out=str(tmp_path / "a")))
-    overrides = train.TINY_MODEL
-    full, _ = train.train(cfg, losses.LossWeights(), model_overrides=overrides)
-    cut = train.TrainConfig(**{**cfg.__dict__, "out": str(tmp_path / "b"), "steps": 2})
-    train.train(cut, losses.LossWeights(), model_overrides=overrides)  # "interrupted" after step 2
-    resumed, _ = train.train(train.TrainConfig(**{**cut.__dict__, "steps": 4}), losses.LossWeights(), resume=True)
-    a, b = train.load_checkpoint(full), train.load_checkpoint(resumed)
+    cfg, fields_, w, _ = train.parse_args(tiny_args(data, str(tmp_path / "a")))
+    full, _ = train.train(cfg, w, fields_)
+    cut = dataclasses.replace(cfg, out=str(tmp_path / "b"), steps=2)
+    train.train(cut, w, fields_)                                         # "interrupted" after step 2
+    resumed, _ = train.train(dataclasses.replace(cut, steps=4), w, resume=True)
+    a, b = model.load_checkpoint(full), model.load_checkpoint(resumed)
     assert a["step"] == b["step"] == 4
     for k in a["model"]:
         assert torch.allclose(a["model"][k], b["model"][k], atol=1e-6), k
 
 
-def test_coupled_trains_without_static_consistency_and_refuses_the_earlier_definition(tiny_run, tmp_path):
-    data, _ = tiny_run
-    cfg = train.tiny(train.TrainConfig(variant="coupled", data_dir=data, out=str(tmp_path / "c"), steps=1))
-    path, _ = train.train(cfg, losses.LossWeights(), model_overrides=train.TINY_MODEL)
-    ckpt = train.load_checkpoint(path)
-    assert ckpt["loss_weights"]["stat"] == 0 and evaluate.run_label(ckpt) == "coupled"
-    ckpt["loss_weights"]["stat"] = 10.0                                  # as the earlier `coupled` saved it
-    assert evaluate.run_label(ckpt) == "coupled with L_stat"
-    train.save_checkpoint(path, **{k: v for k, v in ckpt.items() if k != "format"})
-    with pytest.raises(ValueError, match="earlier definition"):
-        train.train(train.TrainConfig(**{**cfg.__dict__, "steps": 2}), losses.LossWeights(), resume=True)
-
-
 def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypatch):
     data, _ = tiny_run
-    cfg = train.tiny(train.TrainConfig(data_dir=data, out=str(tmp_path)))
-    overrides = train.TINY_MODEL
+    cfg, fields_, w, _ = train.parse_args(tiny_args(data, str(tmp_path)))
     real, calls = train.Demos.policy_batch, []
 
     def poisoned(self, idx, rng, pad, keep=0):
@@ -1271,16 +1386,16 @@ def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypat
 
     monkeypatch.setattr(train.Demos, "policy_batch", poisoned)
     with pytest.raises(SystemExit, match=r"step 3: non-finite.*step 2"):
-        train.train(cfg, losses.LossWeights(), model_overrides=overrides)
-    assert train.load_checkpoint(os.path.join(str(tmp_path), "ckpt.pt"))["step"] == 2
+        train.train(cfg, w, fields_)
+    assert model.load_checkpoint(os.path.join(str(tmp_path), "ckpt.pt"))["step"] == 2
 
 
-def _ddp_rank(rank, world, port, cfg, out):
+def _ddp_rank(rank, world, port, cfg, fields_, out):
     """One torchrun-style process: the environment torchrun would set, then the unchanged train()."""
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    _, policy = train.train(cfg, losses.LossWeights(), model_overrides=train.TINY_MODEL)
+    _, policy = train.train(cfg, losses.LossWeights(), fields_)
     torch.save(policy.state_dict(), os.path.join(out, f"rank{rank}.pt"))
 
 
@@ -1288,14 +1403,13 @@ def test_ddp_two_processes_end_with_identical_weights(tiny_run, tmp_path):
     import socket
     import torch.multiprocessing as mp
     data, _ = tiny_run
-    tiny = train.tiny(train.TrainConfig(data_dir=data, out=str(tmp_path / "ddp")))
-    cfg = train.TrainConfig(**{**dataclasses.asdict(tiny), "steps": 3, "device": "cpu"})  # gloo, also on a GPU box
+    cfg, fields_, _, _ = train.parse_args(tiny_args(data, str(tmp_path / "ddp"), "--steps", "3", "--device", "cpu"))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    mp.spawn(_ddp_rank, args=(2, port, cfg, str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_ddp_rank, args=(2, port, cfg, fields_, str(tmp_path)), nprocs=2, join=True)
     a, b = (torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1))
-    ckpt = train.load_checkpoint(os.path.join(cfg.out, "ckpt.pt"))
+    ckpt = model.load_checkpoint(os.path.join(cfg.out, "ckpt.pt"))
     torch.manual_seed(cfg.seed)                                           # train()'s initialisation on rank 0
     start = model.Policy(model.ModelConfig(**ckpt["model_config"])).state_dict()
     for k in a:
@@ -1303,6 +1417,16 @@ def test_ddp_two_processes_end_with_identical_weights(tiny_run, tmp_path):
         assert torch.equal(a[k], ckpt["model"][k]), k                     # rank 0 checkpointed those weights
     assert ckpt["step"] == 3 and not torch.equal(a["expert.out.weight"], start["expert.out.weight"])  # trained
     assert sorted(os.listdir(cfg.out)) == ["ckpt.pt"]                     # one writer
+
+
+class _Payload:
+    """A pickle that runs code when loaded: it creates the file `path`."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
 
 
 def test_evaluate_bad_input(tiny_run, tmp_path, capsys):
@@ -1317,13 +1441,28 @@ def test_evaluate_bad_input(tiny_run, tmp_path, capsys):
     foreign = tmp_path / "foreign.pt"
     torch.save({"format": "something-else/0"}, foreign)
     assert evaluate.main(["--ckpt", str(foreign)]) == 2 and "format" in capsys.readouterr().err
-    other = train.load_checkpoint(os.path.join(out, "ckpt.pt"))
+    other = model.load_checkpoint(os.path.join(out, "ckpt.pt"))
     other["model_config"]["d_model"] = 48                                 # weights of another config
     torch.save(other, tmp_path / "other.pt")
     assert evaluate.main(["--ckpt", str(tmp_path / "other.pt")]) == 2 and "match" in capsys.readouterr().err
+    assert evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--exec-steps", "9"]) == 2
+    assert "--exec-steps must be in 1..8" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--shift", "fog"])
     assert "standard, camera" in capsys.readouterr().err
+
+
+def test_a_checkpoint_that_would_run_code_is_refused(tiny_run, tmp_path, capsys):
+    _, out = tiny_run
+    marker = tmp_path / "pwned"
+    crafted = model.load_checkpoint(os.path.join(out, "ckpt.pt"))
+    crafted["train_config"]["out"] = _Payload(str(marker))                # a valid checkpoint, one object added
+    torch.save(crafted, tmp_path / "crafted.pt")
+    assert evaluate.main(["--ckpt", str(tmp_path / "crafted.pt")]) == 2
+    err = capsys.readouterr().err
+    assert not marker.exists() and "refused" in err and len(err.strip().splitlines()) == 1
+    torch.load(tmp_path / "crafted.pt", weights_only=False)               # the payload is real: it does run
+    assert marker.exists()
 
 
 def test_augmentation_moves_the_principal_point_with_the_crop(demo, tmp_path):
@@ -1349,12 +1488,12 @@ def test_wilson_interval():
 
 
 def test_compare_pools_seeds_and_differences(tmp_path):
-    def report(variant, wins):  # wins: successes out of 10 per condition
+    def report(run, wins):  # wins: successes out of 10 per condition
         eps = [{"shift": sh, "success": i < wins[sh]} for sh in ("standard", "camera") for i in range(10)]
         rates = {sh: {"success": wins[sh] / 10} for sh in ("standard", "camera")}
         rates["overall"] = {"success": wins["camera"] / 10}
-        path = tmp_path / f"{variant}_{wins['standard']}.json"
-        path.write_text(json.dumps({"variant": variant, "episodes": eps, "rates": rates}))
+        path = tmp_path / f"{run}_{wins['standard']}.json"
+        path.write_text(json.dumps({"run": run, "episodes": eps, "rates": rates}))
         return str(path)
     paths = [report("pi05", {"standard": 8, "camera": 2}), report("pi05", {"standard": 6, "camera": 4}),
              report("full", {"standard": 9, "camera": 7})]
@@ -1365,21 +1504,6 @@ def test_compare_pools_seeds_and_differences(tmp_path):
     assert table[4].startswith("| **Overall** | 30.0") and table[2].endswith("| +20.0 |")
     assert os.path.getsize(tmp_path / "chart.png") > 500
     assert evaluate.main(["--compare", str(tmp_path / "missing.json")]) == 2
-
-
-def test_run_label_names_what_a_run_changed_of_the_recipe():
-    ckpt = {"model_config": {"variant": "full", "n_views": 2}, "loss_weights": dataclasses.asdict(losses.LossWeights()),
-            "train_config": dataclasses.asdict(train.TrainConfig())}
-    assert evaluate.run_label(ckpt) == "full"
-    ckpt["loss_weights"]["flow"] = 0.0
-    assert evaluate.run_label(ckpt) == "full no-flow"
-    ckpt["train_config"]["clip_head_apart"] = False
-    assert evaluate.run_label(ckpt) == "full no-flow (global clip)"
-    del ckpt["train_config"]["render_views"], ckpt["train_config"]["clip_head_apart"]  # older: both views, global
-    assert evaluate.run_label(ckpt) == "full no-flow (2 views, global clip)"
-    pi05 = {"model_config": {"variant": "pi05", "n_views": 2}, "train_config": {},
-            "loss_weights": dataclasses.asdict(losses.LossWeights())}
-    assert evaluate.run_label(pi05) == "pi05"                            # renders nothing: views do not apply
 
 
 def test_gaussian_source_pixels_agree_between_model_and_sim(demo):

@@ -4,16 +4,22 @@
 2. trains the `full` variant: L = L_act + lambda_cur L_cur + lambda_fut L_fut (losses.py), rendering only a
    subset of the batch, the horizons and the views each step (the world terms stay exact, just subsampled),
 3. checkpoints atomically to runs/<variant>/ckpt.pt (resume with --resume),
-4. evaluates the deployed policy briefly and writes the decoded-world figure.
+4. evaluates the deployed policy briefly and writes the decoded-world figure (evaluate.py).
+
+Every field of TrainConfig, model.ModelConfig and losses.LossWeights (as --lambda-<term>) is a flag:
 
     python train.py --variant pi05 --steps 3000 --out runs/pi05
-    python train.py --tiny                       # a few seconds: the smoke setting the tests use
+    python train.py --lambda-rgb 0                # the no-rgb ablation
+    python train.py --tiny                        # seconds: the smoke preset the tests use
+    python train.py --bench                       # parameters and ms per training step of every variant
 """
 import argparse
+import inspect
 import math
 import os
+import re
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import MISSING, asdict, dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -21,46 +27,83 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile, record_function
 
+import evaluate
 import losses
 import model
 import sim
 
-CKPT_FORMAT = "gaussiandream-pp-teaching/1"
-TINY_MODEL = {"d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # the --tiny setting's model
-
 
 @dataclass
 class TrainConfig:
-    variant: str = "full"        # one of model.VARIANTS
+    variant: str = "full"        # model variant, the ablation row: pi05, tokens, current, uncoupled, coupled, full
     episodes: int = 200          # expert demos (seeds data_seed ..)
-    data_seed: int = 0           # first demo seed; evaluation uses seeds from 1_000_000 on
+    data_seed: int = 0           # first demo seed; evaluation uses 1,000,000+ (test) and 2,000,000+ (validation)
     data_dir: str = "data/demos"  # demo cache (git-ignored)
     steps: int = 6000            # optimiser steps
-    batch_size: int = 32
-    lr: float = 1e-3             # AdamW peak learning rate, linear warmup then cosine decay to 10%
-    warmup: int = 200
-    weight_decay: float = 0.01
-    grad_clip: float = 1.0       # max gradient norm
-    clip_head_apart: bool = True  # the World Representation Head's gradient is clipped apart from the policy's
+    batch_size: int = 32         # samples per optimiser step
+    lr: float = 1e-3             # AdamW peak learning rate, linear warmup then cosine decay to a tenth
+    warmup: int = 200            # warmup steps
+    weight_decay: float = 0.01   # AdamW weight decay
+    grad_clip: float = 1.0       # max gradient norm, of the policy and of the head each on its own
     ema: float = 0.999           # decay of the weight EMA used for evaluation
     shift_pad: int = 4           # random-shift augmentation of the policy's images, pixels
     render_batch: int = 1        # samples of the batch whose worlds are decoded and rendered each step
-    render_horizons: int = 1     # horizon slots rendered each step (drawn at random from the 4)
+    render_horizons: int = 1     # horizon slots rendered each step (drawn at random)
     render_views: int = 1        # camera views rendered each step (drawn at random; the world is shared by both)
     render_size: int = 32        # supervision images are rendered at this size (targets area-downsampled)
-    seed: int = 0
+    seed: int = 0                # training seed (batches, flow noise, initialisation)
     out: str = ""                # run folder; default runs/<variant>
-    device: str = ""             # default: cuda when present, else cpu
-    eval_episodes: int = 20      # closed-loop episodes after training (standard condition)
-    ckpt_every: int = 250
+    device: str = ""             # cpu or cuda; default cuda when present
+    eval_episodes: int = 20      # closed-loop standard episodes after training (0: none)
+    ckpt_every: int = 250        # steps between checkpoints
     log_every: float = 5.0       # seconds between log lines
 
+    def __post_init__(self):
+        if self.variant not in model.VARIANTS:
+            raise ValueError(f"variant must be one of {', '.join(model.VARIANTS)}, got {self.variant!r}")
+        for name, lo, hi in (("episodes", 1, None), ("data_seed", 0, None), ("steps", 1, None),
+                             ("batch_size", 1, None), ("warmup", 0, None), ("weight_decay", 0, None),
+                             ("ema", 0, 1), ("shift_pad", 0, None), ("render_batch", 1, self.batch_size),
+                             ("render_horizons", 1, None), ("render_views", 1, None), ("render_size", 1, None),
+                             ("seed", 0, None), ("eval_episodes", 0, None), ("ckpt_every", 1, None),
+                             ("log_every", 0, None)):
+            value = getattr(self, name)
+            if value < lo or (hi is not None and value > hi):
+                want = f">= {lo}" if hi is None else f"in {lo}..{hi}"
+                raise ValueError(f"{name} must be {want}, got {value}")
+        for name in ("lr", "grad_clip"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
-def tiny(cfg):
-    """The smoke setting: seconds on a CPU, every code path exercised."""
-    return TrainConfig(**{**asdict(cfg), "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1,
-                          "render_batch": 2, "render_horizons": 2, "render_views": 1, "eval_episodes": 1,
-                          "ckpt_every": 2, "log_every": 0.0})
+
+TINY = {"episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2, "render_horizons": 2,
+        "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0,                       # TrainConfig
+        "d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # model.ModelConfig
+NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every")
+
+
+def check_together(cfg, mcfg):
+    """What TrainConfig cannot check alone: the rendered views, horizons and size must exist in the model."""
+    if cfg.render_views > mcfg.n_views:
+        raise ValueError(f"render_views must be in 1..{mcfg.n_views} (the views), got {cfg.render_views}")
+    if cfg.render_horizons > mcfg.n_pred_tokens:
+        raise ValueError(f"render_horizons must be in 1..{mcfg.n_pred_tokens} (the horizons), "
+                         f"got {cfg.render_horizons}")
+    if mcfg.image_size % cfg.render_size:
+        raise ValueError(f"render_size must divide image_size {mcfg.image_size}, got {cfg.render_size}")
+
+
+def run_label(cfg, mcfg, weights):
+    """The variant plus what the run changed of the default recipe, e.g. "full no-rgb" or "full (render_views=2)";
+    evaluation reports are grouped by it."""
+    w0, off = losses.LossWeights(), []
+    for name, value in asdict(weights).items():
+        if value != getattr(w0, name):
+            off.append(f"no-{name}" if value == 0 else f"lambda_{name}={value}")
+    m0, t0 = asdict(model.ModelConfig(variant=mcfg.variant)), TrainConfig()
+    more = [f"{k}={v}" for k, v in asdict(mcfg).items() if k not in ("vocab", "variant") and v != m0[k]]
+    more += [f"{k}={v}" for k, v in asdict(cfg).items() if k not in NOT_RECIPE and v != getattr(t0, k)]
+    return " ".join([cfg.variant, *off]) + (f" ({', '.join(more)})" if more else "")
 
 
 class Demos:
@@ -119,7 +162,7 @@ class Demos:
         both seen from the same cfg.render_views random views."""
         A, s = self.arrays, self.arrays["rgb"].shape[2] // self.field
         views = np.sort(rng.choice(A["rgb"].shape[1], cfg.render_views, replace=False))
-        targets = {"cur": {**self.images(idx, views, cfg.render_size), "index": torch.arange(len(idx))}}
+        targets = {"cur": self.images(idx, views, cfg.render_size)}
         if not future:
             return targets
         slot = np.sort(rng.choice(len(self.horizons), cfg.render_horizons, replace=False))
@@ -131,7 +174,7 @@ class Demos:
         flow, static = sim.scene_flow(src(A["depth"]), A["K"][t], A["viewmat"][t], src(A["seg"]), src(A["valid"]),
                                       A["poses"][t][:, None], A["poses"][th.ravel()][:, None], stride=s)
         per_gauss = lambda x: torch.from_numpy(x.reshape(len(idx), len(slot), -1, *x.shape[4:]))  # noqa: E731
-        targets["fut"] = {**self.images(th.ravel(), views, cfg.render_size), "index": torch.arange(len(idx)),
+        targets["fut"] = {**self.images(th.ravel(), views, cfg.render_size),
                           "slot": torch.from_numpy(slot), "horizon_valid": torch.from_numpy(ok),
                           "flow": per_gauss(flow), "flow_valid": per_gauss(src(A["valid"]) & (src(A["seg"]) >= 0)),
                           "static": per_gauss(static)}
@@ -149,28 +192,27 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
         batch = to_device(demos.policy_batch(idx, rng, cfg.shift_pad, keep), device)
         targets, world_index = {}, None
         if core.cfg.has_head:
-            targets = to_device(demos.world_targets(idx[:cfg.render_batch], rng, cfg, core.cfg.has_future), device)
-            world_index = torch.arange(cfg.render_batch, device=device)
+            targets = to_device(demos.world_targets(idx[:keep], rng, cfg, core.cfg.has_future), device)
+            world_index = torch.arange(keep, device=device)
     out = policy(batch, world_index=world_index)
     with record_function("losses"):
-        loss, terms, _ = losses.total_loss(out, targets, weights)
+        loss, terms = losses.total_loss(out, targets, weights)
     with record_function("backward"):
         opt.zero_grad(set_to_none=True)
         loss.backward()
     with record_function("optimizer"):
-        clip_gradients(core, cfg.grad_clip, cfg.clip_head_apart)
+        clip_gradients(core, cfg.grad_clip)
         opt.step()
     return loss.detach(), terms
 
 
-def clip_gradients(policy, max_norm, head_apart=True):
-    """Clip the policy's and the training-only head's gradient norms each on its own (head_apart), or both as one.
-    One global norm lets the head's motion terms (L1, whose gradient does not shrink near the optimum) scale down
-    the policy's step: a trained `coupled with L_stat` head's gradient norm was ~25x the policy's. The head's
-    gradient into the backbone counts with the policy either way."""
-    head = list(policy.head.parameters()) if policy.head is not None and head_apart else []
-    ids = {id(p) for p in head}
-    for group in ([p for p in policy.parameters() if id(p) not in ids], head):
+def clip_gradients(policy, max_norm):
+    """Clip the policy's and the training-only head's gradient norms each on its own. One global norm would let
+    the head's L1 motion terms (whose gradient does not shrink near the optimum) scale down the policy's step; the
+    head's gradient into the backbone counts with the policy."""
+    head = {id(p) for p in policy.head.parameters()} if policy.head is not None else set()
+    for group in ([p for p in policy.parameters() if id(p) not in head],
+                  [p for p in policy.parameters() if id(p) in head]):
         if group:
             torch.nn.utils.clip_grad_norm_(group, max_norm)
 
@@ -190,7 +232,8 @@ def bench_setup(cfg, variants):
 
 
 def bench(cfg, variants, steps=20):
-    """Median training-step time of each variant at the same batch size, interleaved in one run."""
+    """Parameters and median training-step time of each variant at the same batch size, interleaved in one run
+    (the machine may be shared: compare the ratios)."""
     demos, runs = bench_setup(cfg, variants)
     rng, times = np.random.default_rng(0), {v: [] for v in variants}
     for i in range(steps + 2):                                           # 2 warm-up rounds
@@ -200,10 +243,11 @@ def bench(cfg, variants, steps=20):
             if i >= 2:
                 times[v].append(time.perf_counter() - t0)
     base = np.median(times[variants[0]])
-    print(f"| variant | ms / training step (batch {cfg.batch_size}, median of {steps}) | ratio to {variants[0]} |")
-    print("|---|---|---|")
+    print(f"| variant | parameters (M) | ms / training step (batch {cfg.batch_size}, median of {steps}) "
+          f"| ratio to {variants[0]} |\n|---|---|---|---|")
     for v in variants:
-        print(f"| {v} | {np.median(times[v]) * 1e3:.0f} | {np.median(times[v]) / base:.2f} |")
+        print(f"| {v} | {runs[v][0].param_counts()['total'] / 1e6:.3f} | {np.median(times[v]) * 1e3:.0f} "
+              f"| {np.median(times[v]) / base:.2f} |")
 
 
 def profile_step(cfg, variant="full", steps=5):
@@ -223,8 +267,6 @@ def profile_step(cfg, variant="full", steps=5):
     print(f"| {variant} step, batch {cfg.batch_size} | ms | share of the {total:.0f} ms step |\n|---|---|---|")
     for k in parts:  # rasterizer (forward) is inside losses; its backward is inside backward
         print(f"| {k} | {ms.get(k, 0):.0f} | {ms.get(k, 0) / total:.0%} |")
-    back = ms.get("_RenderTilesBackward", 0.0)                          # the hand-written backward
-    print(f"| rasterizer backward (inside backward) | {back:.0f} | {back / total:.0%} |")
 
 
 def random_shift(rgb, pad, rng):
@@ -249,51 +291,12 @@ def to_device(obj, device):
 
 
 def save_checkpoint(path, **ckpt):
-    """Write to a temp file, then rename: an interrupted run keeps the last complete checkpoint."""
+    """Write to a temp file, then rename: an interrupted run keeps the last complete checkpoint. Everything in it
+    is a tensor, number, string, list or dict, so model.load_checkpoint can open it with weights_only=True."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     tmp = path + ".tmp"
-    torch.save({"format": CKPT_FORMAT, **ckpt}, tmp)
+    torch.save({"format": model.CKPT_FORMAT, **ckpt}, tmp)
     os.replace(tmp, path)
-
-
-def train_config_of(ckpt):
-    """The TrainConfig a checkpoint was trained with. Fields that older checkpoints lack get the value those runs
-    used: every view rendered each step, one global gradient norm."""
-    old = {"render_views": ckpt["model_config"]["n_views"], "clip_head_apart": False}
-    return TrainConfig(**{**old, **ckpt["train_config"]})
-
-
-def kept_static_consistency(ckpt):
-    """A `coupled` checkpoint of the earlier definition, which trained with L_stat; `coupled` records it as 0."""
-    return ckpt["model_config"]["variant"] == "coupled" and bool(ckpt["loss_weights"].get("stat", 0))
-
-
-def load_checkpoint(path, map_location="cpu"):
-    """The checkpoint dict, or a clear error for a missing, corrupt or foreign file."""
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no checkpoint at {path}; create it with: python train.py --out "
-                                f"{os.path.dirname(path) or '.'}")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as e:
-        raise ValueError(f"checkpoint {path} is corrupt or not a torch file ({type(e).__name__}); recreate it "
-                         f"with: python train.py --out {os.path.dirname(path) or '.'}") from e
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
-        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(f"checkpoint {path} has format {found!r}, this code reads {CKPT_FORMAT!r}; retrain "
-                         f"with: python train.py --out {os.path.dirname(path) or '.'}")
-    return ckpt
-
-
-def build_policy(ckpt, weights="ema"):
-    """Rebuild the policy a checkpoint describes (its config, vocabulary and normalisation included)."""
-    try:
-        policy = model.Policy(model.ModelConfig(**ckpt["model_config"]))
-        policy.load_state_dict(ckpt[weights])
-    except (KeyError, TypeError, RuntimeError) as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ValueError(f"checkpoint does not match this code's model: {first}") from e
-    return policy
 
 
 def lr_at(step, cfg):
@@ -301,19 +304,6 @@ def lr_at(step, cfg):
         return cfg.lr * (step + 1) / cfg.warmup
     progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
-
-
-def train_config(args):
-    return TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)},
-                       clip_head_apart=not args.global_clip)
-
-
-def loss_weights(args):
-    w = losses.LossWeights()
-    for term in ("rgb", "depth", "alpha", "flow"):
-        if getattr(args, f"no_{term}"):
-            setattr(w, term, 0.0)
-    return w
 
 
 def distributed(device):
@@ -334,23 +324,19 @@ def distributed(device):
     return rank, world, device
 
 
-def train(cfg, weights, resume=False, model_overrides=None):
-    """Train one policy; returns (checkpoint path, trained policy). resume: continue <out>/ckpt.pt as it was
-    configured (its settings and loss weights; only steps and device come from cfg). Under torchrun every rank
-    trains on its own shard with batch_size / world_size samples; only rank 0 logs and checkpoints."""
+def train(cfg, weights, model_fields=None, resume=False):
+    """Train one policy; returns (checkpoint path, trained policy). model_fields: ModelConfig fields to change.
+    resume: continue <out>/ckpt.pt as it was configured (only steps and device come from cfg). Under torchrun
+    every rank trains on its own shard with batch_size / world_size samples; only rank 0 logs and checkpoints."""
     ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
-    prior = load_checkpoint(ckpt_path) if resume else None
+    prior = model.load_checkpoint(ckpt_path) if resume else None
     if prior is not None:
-        cfg = replace(train_config_of(prior), steps=cfg.steps, device=cfg.device)
+        cfg = replace(TrainConfig(**prior["train_config"]), steps=cfg.steps, device=cfg.device)
         weights = losses.LossWeights(**prior["loss_weights"])
-        if kept_static_consistency(prior):
-            raise ValueError(f"{ckpt_path} is a `coupled` run of the earlier definition, which kept L_stat; this "
-                             f"code's `coupled` has no static consistency. Retrain: python train.py --variant coupled")
     rank, world, device = distributed(torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")))
-    if cfg.batch_size % world:
-        raise ValueError(f"batch_size {cfg.batch_size} must be divisible by the {world} processes")
-    if cfg.render_batch > cfg.batch_size // world:
-        raise ValueError(f"render_batch {cfg.render_batch} exceeds the per-process batch {cfg.batch_size // world}")
+    if cfg.batch_size % world or cfg.render_batch > cfg.batch_size // world:
+        raise ValueError(f"batch_size {cfg.batch_size} must split evenly over the {world} processes, each with at "
+                         f"least render_batch {cfg.render_batch} samples")
     torch.manual_seed(cfg.seed + 100_003 * rank)                         # ranks draw different flow noise
     rng = np.random.default_rng(cfg.seed if world == 1 else [cfg.seed, rank])  # and different batches
     if rank == 0:                                                        # one writer for the demo cache
@@ -363,11 +349,8 @@ def train(cfg, weights, resume=False, model_overrides=None):
         mcfg = model.ModelConfig(**prior["model_config"])
     else:
         vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
-        mcfg = model.ModelConfig(**{"variant": cfg.variant, "vocab": vocab, **(model_overrides or {})})
-    if mcfg.variant == "coupled":                                        # no static consistency: the checkpoint
-        weights = replace(weights, stat=0.0)                             # records L_stat as off
-    if not 1 <= cfg.render_views <= mcfg.n_views:
-        raise ValueError(f"render_views {cfg.render_views} must be between 1 and the {mcfg.n_views} views")
+        mcfg = model.ModelConfig(**{**(model_fields or {}), "variant": cfg.variant, "vocab": vocab})
+    check_together(cfg, mcfg)
     demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
     shard = np.arange(rank, demos.n, world)                              # this rank's demo steps
     policy = model.Policy(mcfg)
@@ -392,8 +375,8 @@ def train(cfg, weights, resume=False, model_overrides=None):
     net = policy                                                         # what train_step calls
     if world > 1:
         # DDP broadcasts rank 0's weights, then averages gradients every step. Unused parameters are allowed: a
-        # switched-off term, or a step whose sampled horizons all fall past the episode's end, leaves part of the
-        # head without a gradient. A rank that stops (a non-finite loss) makes torchrun stop the others.
+        # step whose sampled horizons all fall past the episode's end leaves part of the head without a gradient.
+        # A rank that stops (a non-finite loss) makes torchrun stop the others.
         net = torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
     ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())  # after the broadcast
     ema.to(device).eval().requires_grad_(False)
@@ -403,13 +386,14 @@ def train(cfg, weights, resume=False, model_overrides=None):
     def checkpoint():
         saved["step"] = step
         save_checkpoint(ckpt_path, model_config=asdict(mcfg), train_config=asdict(cfg), loss_weights=asdict(weights),
-                        model=policy.state_dict(), ema=ema.state_dict(), optimizer=opt.state_dict(), step=step,
+                        run=run_label(cfg, mcfg, weights), model=policy.state_dict(), ema=ema.state_dict(),
+                        optimizer=opt.state_dict(), step=step,
                         rng={"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
                              "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None})
 
     log = print if rank == 0 else (lambda *a, **k: None)
-    log(f"training {cfg.variant} on {device} x {world}: {demos.n} samples from {len(files)} demos, "
-        f"{policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
+    log(f"training {run_label(cfg, mcfg, weights)} on {device} x {world}: {demos.n} samples from {len(files)} "
+        f"demos, {policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
     t_log, t_start, start_step = time.time(), time.time(), step
     while step < cfg.steps:
         t0 = time.time()
@@ -430,7 +414,7 @@ def train(cfg, weights, resume=False, model_overrides=None):
             ms = (time.time() - t0) * 1e3
             eta = (time.time() - t_start) / (step - start_step) * (cfg.steps - step)
             log(f"step {step:5d} | loss {loss.item():.4f} | " + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
-                  + f" | {ms:.0f} ms/step | eta {eta / 60:.1f} min", flush=True)
+                + f" | {ms:.0f} ms/step | eta {eta / 60:.1f} min", flush=True)
             t_log = time.time()
     if world > 1:
         dist.barrier()                                                   # rank 0's checkpoint is complete
@@ -438,94 +422,65 @@ def train(cfg, weights, resume=False, model_overrides=None):
     return ckpt_path, policy
 
 
-def world_figure(ckpt, path, t_frac=0.4):
-    """The paper's qualitative figure: ground truth, Current Reconstruction and Future Prediction, RGB and depth,
-    both views, for one demo step; written as a PNG. Needs a checkpoint whose policy has the head."""
-    import cv2
-    cfg, policy = train_config_of(ckpt), build_policy(ckpt).eval()
-    if not policy.cfg.has_head:
-        raise ValueError(f"variant {policy.cfg.variant!r} has no World Representation Head to visualise")
-    files = sim.collect(1, seed=cfg.data_seed, out_dir=cfg.data_dir, verbose=False)
-    demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
-    size, idx = demos.arrays["rgb"].shape[2], np.array([int(t_frac * demos.n)])
-    rng = np.random.default_rng(0)
-    fig_cfg = TrainConfig(**{**asdict(cfg), "render_size": size, "render_horizons": len(policy.cfg.horizons),
-                                         "render_views": policy.cfg.n_views})
-    targets = demos.world_targets(idx, rng, fig_cfg, policy.cfg.has_future)
-    with torch.no_grad():
-        world = policy(demos.policy_batch(idx, rng, 0))["world"]
-        V = policy.cfg.n_views
-        cur = losses.render(losses.repeat_views(world, V), targets["cur"]["K"], targets["cur"]["viewmat"], size)
-    columns = [("ground truth t", targets["cur"]["rgb"], targets["cur"]["depth"], targets["cur"]["valid"]),
-               ("current recon.", cur[0], cur[1], cur[2] > 0.5)]
-    if policy.cfg.has_future:
-        slot = int(np.flatnonzero(targets["fut"]["horizon_valid"][0].numpy())[-1])  # the longest valid horizon
-        fut = {k: v[:, slot] for k, v in world["future"].items() if v is not None}
-        tf = {k: targets["fut"][k].reshape(len(policy.cfg.horizons), -1, *targets["fut"][k].shape[1:])[slot]
-              for k in ("rgb", "depth", "valid", "K", "viewmat")}
-        with torch.no_grad():
-            pred = losses.render(losses.repeat_views(fut, V), tf["K"], tf["viewmat"], size)
-        h = policy.cfg.horizons[slot]
-        columns += [(f"ground truth t+{h}", tf["rgb"], tf["depth"], tf["valid"]),
-                    (f"future pred. t+{h}", pred[0], pred[1], pred[2] > 0.5)]
-    lo, hi = float(targets["cur"]["depth"][targets["cur"]["valid"]].min()), float(
-        targets["cur"]["depth"][targets["cur"]["valid"]].max())
-    tiles = []
-    for name, rgb, depth, valid in columns:
-        rows = []
-        for v in range(rgb.shape[0]):
-            img = (rgb[v].permute(1, 2, 0).clamp(0, 1).numpy() * 255).astype(np.uint8)[..., ::-1]
-            d = ((depth[v, 0].numpy() - lo) / max(hi - lo, 1e-6)).clip(0, 1)
-            dimg = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
-            dimg[~valid[v, 0].numpy()] = 0
-            rows += [img, dimg]
-        col = cv2.resize(np.concatenate(rows, 0), None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
-        label = np.full((24, col.shape[1], 3), 255, np.uint8)
-        cv2.putText(label, name, (4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-        tiles.append(np.concatenate([label, col], 0))
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    cv2.imwrite(path, np.concatenate(tiles, 1))
-    return path
+# ------------------------------------------------------------------ command line: one flag per dataclass field
+class Parser(argparse.ArgumentParser):
+    def error(self, message):                                            # one line and exit 2, no usage dump
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def field_help(cls):
+    """{field: its trailing comment} read from the dataclass's source: the comments are the documentation."""
+    return dict(re.findall(r"^\s+(\w+): [^#\n]*#\s*(.*)$", inspect.getsource(cls), re.M))
+
+
+CONFIGS = ((TrainConfig, "", ()), (model.ModelConfig, "", ("variant", "deployed", "vocab")),
+           (losses.LossWeights, "lambda_", ()))
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description="Train a GaussianDream++ (teaching scale) policy.")
-    p.add_argument("--variant", default="full", choices=model.VARIANTS, help="model variant / ablation row")
-    for term in ("rgb", "depth", "alpha", "flow"):
-        p.add_argument(f"--no-{term}", action="store_true", help=f"switch the {term} supervision off")
-    defaults = TrainConfig()
-    for name, help_ in (("steps", "optimiser steps"), ("episodes", "expert demos"), ("batch_size", "batch size"),
-                        ("seed", "training seed"), ("eval_episodes", "closed-loop episodes after training (0: none)"),
-                        ("render_views", "camera views rendered per step (1 or 2)")):
-        p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name), help=help_)
-    p.add_argument("--global-clip", action="store_true", help="clip the head's and the policy's gradients as one")
-    p.add_argument("--out", default="", help="run folder (default runs/<variant>)")
-    p.add_argument("--data-dir", default=defaults.data_dir, help="demo cache folder")
-    p.add_argument("--device", default="", help="cpu or cuda (default: cuda when present)")
-    p.add_argument("--resume", action="store_true", help="continue from <out>/ckpt.pt")
-    p.add_argument("--tiny", action="store_true", help="seconds-long smoke run (tests)")
-    p.add_argument("--bench", action="store_true", help="time a training step of every variant and stop")
-    p.add_argument("--profile", action="store_true", help="where one training step's time goes, and stop")
-    return p.parse_args(argv)
+    """(TrainConfig, ModelConfig fields to change, LossWeights, args): defaults, then --tiny, then the flags."""
+    p = Parser(description="Train a GaussianDream++ (teaching scale) policy.",
+               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for cls, prefix, skip in CONFIGS:
+        group, helps = p.add_argument_group(cls.__name__), field_help(cls)
+        for f in fields(cls):
+            if f.name in skip:
+                continue
+            kind = type(f.default) if f.default is not MISSING else str
+            kw = {"nargs": "+", "type": type(f.default[0])} if kind is tuple else {"type": kind}
+            if kind is bool:
+                kw = {"action": argparse.BooleanOptionalAction}
+            group.add_argument("--" + (prefix + f.name).replace("_", "-"), dest=prefix + f.name,
+                               default=argparse.SUPPRESS, help=helps.get(f.name, "").replace("%", "%%"), **kw)
+    p.add_argument("--tiny", action="store_true", help="the smoke preset: " + ", ".join(
+        f"{k}={v}" for k, v in TINY.items()) + " (flags given still win)")
+    p.add_argument("--resume", action="store_true", help="continue <out>/ckpt.pt as it was configured")
+    p.add_argument("--bench", action="store_true", help="parameters and ms per training step of every variant")
+    p.add_argument("--profile", action="store_true", help="where one training step of --variant spends its time")
+    args = vars(p.parse_args(argv))
+    given = {**(TINY if args["tiny"] else {}), **args}
+    try:
+        cfg = TrainConfig(**{f.name: given[f.name] for f in fields(TrainConfig) if f.name in given})
+        model_fields = {f.name: given[f.name] for f in fields(model.ModelConfig) if f.name in given}
+        check_together(cfg, model.ModelConfig(**model_fields))
+        weights = losses.LossWeights(**{f.name: given["lambda_" + f.name] for f in fields(losses.LossWeights)
+                                        if "lambda_" + f.name in given})
+    except ValueError as e:
+        p.error(str(e))
+    return cfg, model_fields, weights, args
 
 
 def main(argv=None):
-    args = parse_args(argv)
+    cfg, model_fields, weights, args = parse_args(argv)
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
-    cfg = train_config(args)
-    if args.bench:
+    if args["bench"]:
         bench(cfg, model.VARIANTS)
         return
-    if args.profile:
-        profile_step(cfg, args.variant)
+    if args["profile"]:
+        profile_step(cfg, cfg.variant)
         return
-    overrides = None
-    if args.tiny:
-        cfg = tiny(cfg)
-        overrides = TINY_MODEL
-    ckpt_path, _ = train(cfg, loss_weights(args), resume=args.resume, model_overrides=overrides)
+    ckpt_path, _ = train(cfg, weights, model_fields, resume=args["resume"])
     if int(os.environ.get("RANK", "0")) == 0:
-        import evaluate
         evaluate.after_training(ckpt_path, cfg.eval_episodes)
 
 
