@@ -1,13 +1,17 @@
 """Closed-loop evaluation of a trained policy under the LIBERO-Plus style shifts.
 
-    python evaluate.py --shift layout            # 50 episodes, success rate with a 95% Wilson interval
+    python evaluate.py --shift layout            # 50 episodes over levels 1-5, success with a 95% Wilson interval
     python evaluate.py --shift all               # standard + the seven shifts, a table like the paper's
+    python evaluate.py --shift all --expert      # the scripted expert in the policy's place
     python evaluate.py --visualize               # decoded-world figure (variants with a head)
     python evaluate.py --latency                 # one action chunk, deployed policy vs a pi05 policy
 
 The policy is deployed first (policy.deploy(): no World Representation Head, no renderer). It predicts an
 action chunk of H_a steps and executes the first --exec-steps of them before predicting again (receding
-horizon). Evaluation seeds start at 1_000_000, far from the training demos' seeds 0 .. episodes-1.
+horizon). A shift's score pools its levels 1-5, as LIBERO-Plus scores a dimension: episode i runs at level
+1 + i % 5 with seed --seed + i. The episodes of a condition are stepped together, one batched policy call for
+all live episodes; each draws its flow noise from its own generator, so batching changes no episode's draws.
+Test seeds start at 1,000,000 (final tables), validation seeds at 2,000,000 (every recipe and calibration).
 """
 import argparse
 import json
@@ -25,6 +29,7 @@ import sim
 
 EVAL_SEED = 1_000_000  # test seeds, for final tables; every recipe and calibration choice uses VAL_SEED
 VAL_SEED = 2_000_000
+LEVELS = (1, 2, 3, 4, 5)
 EXEC_STEPS = 2  # actions run per chunk; chosen on validation seeds 2,000,000+ (1: 97%, 2: 93%, 4: 87%, 8: 50% of 30)
 
 
@@ -39,28 +44,53 @@ def wilson(successes, n, z=1.96):
 
 
 def obs_to_batch(obs, device):
-    """One env observation -> the policy's batch-of-one input (images float in [0,1], (1,V,3,H,W))."""
-    return {"rgb": torch.from_numpy(obs["rgb"]).permute(0, 3, 1, 2)[None].float().div(255).to(device),
-            "state": torch.from_numpy(obs["state"])[None].to(device), "instruction": [obs["instruction"]],
-            "K": torch.from_numpy(obs["K"])[None].to(device),
-            "viewmat": torch.from_numpy(obs["viewmat"])[None].to(device)}
+    """Env observations (a list) -> the policy's batch (images float in [0,1], (B,V,3,H,W))."""
+    stack = lambda k: torch.from_numpy(np.stack([o[k] for o in obs])).to(device)  # noqa: E731
+    return {"rgb": stack("rgb").permute(0, 1, 4, 2, 3).float().div(255), "state": stack("state"),
+            "instruction": [o["instruction"] for o in obs], "K": stack("K"), "viewmat": stack("viewmat")}
 
 
-def run_episode(env, policy, seed, exec_steps, frames=None):
-    """One closed-loop episode; appends annotated frames (both views side by side) when `frames` is a list."""
-    obs, info = env.reset(seed=seed)
-    device = next(policy.parameters()).device
-    done = False
-    while not done:
-        chunk = policy.sample_actions(obs_to_batch(obs, device))[0].cpu().numpy()  # (H_a, 4)
-        for action in chunk[:exec_steps]:
-            obs, _, terminated, truncated, info = env.step(action)
-            if frames is not None:
-                frames.append(np.concatenate(list(obs["rgb"]), 1))
-            done = terminated or truncated
-            if done:
-                break
-    return info["success"], env.steps
+class Episode:
+    """One live episode: its seed, level, flow-noise generator, last observation and frames."""
+
+    def __init__(self, env, index, seed, shift, level, record):
+        self.env, self.index, self.seed, self.level = env, index, seed, level
+        self.obs, self.info = env.reset(seed=seed, options={"shift": shift, "level": level or 3})
+        self.task = self.info["task"]
+        self.noise = torch.Generator().manual_seed(seed)
+        self.frames = [] if record else None
+
+    def step(self, action):
+        self.obs, _, terminated, truncated, self.info = self.env.step(action)
+        if self.frames is not None:
+            self.frames.append(np.concatenate(list(self.obs["rgb"]), 1))
+        return terminated or truncated
+
+
+def run_condition(envs, policy, shift, episodes, seed, levels, exec_steps, videos=0, progress=None):
+    """Every episode of one condition, up to len(envs) at a time: one batched policy call per chunk for all live
+    episodes (policy None: the scripted expert, one action per call). Returns the finished Episodes in order."""
+    queue, live, done = list(range(episodes)), [], []
+    device = next(policy.parameters()).device if policy is not None else "cpu"
+    while queue or live:
+        free = [e for e in envs if all(ep.env is not e for ep in live)]
+        while queue and free:
+            i = queue.pop(0)
+            live.append(Episode(free.pop(), i, seed + i, shift, levels[i % len(levels)], i < videos))
+        if policy is None:
+            chunks = [[ep.env.expert_action()] for ep in live]
+        else:
+            cfg = policy.cfg
+            noise = torch.stack([torch.randn(cfg.chunk, cfg.action_dim, generator=ep.noise) for ep in live])
+            chunks = policy.sample_actions(obs_to_batch([ep.obs for ep in live], device), noise.to(device))
+            chunks = chunks.cpu().numpy()[:, :exec_steps]                # (B, exec_steps, 4)
+        for ep, chunk in zip(list(live), chunks):
+            if any(ep.step(action) for action in chunk):
+                live.remove(ep)
+                done.append(ep)
+                if progress:
+                    progress(done)
+    return sorted(done, key=lambda ep: ep.index)
 
 
 def write_video(path, frames, success, fps=10):
@@ -78,31 +108,27 @@ def write_video(path, frames, success, fps=10):
     writer.release()
 
 
-def evaluate(policy, shifts, episodes, seed, level, exec_steps, out_dir, videos=3, progress=True, meta=None):
-    """Run `episodes` episodes per shift; returns the report dict (also written as JSON with videos)."""
+def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos=3, batch=50, progress=True,
+             meta=None):
+    """Run `episodes` episodes per shift over `levels`, `batch` at a time; returns the report dict (also written
+    as JSON, with videos). policy None: the scripted expert."""
     os.makedirs(out_dir, exist_ok=True)
+    size = policy.cfg.image_size if policy is not None else 64
+    envs = [sim.PickPlaceEnv(image_size=size) for _ in range(max(1, min(batch, episodes)))]
     records = []
     for shift in shifts:
-        env = sim.PickPlaceEnv(shift, level=level, image_size=policy.cfg.image_size)
-        for i in range(episodes):
-            frames = [] if i < videos else None
-            success, steps = run_episode(env, policy, seed + i, exec_steps, frames)
-            records.append({"seed": seed + i, "shift": shift, "level": level, "success": bool(success),
-                            "steps": steps})
-            if frames:
-                write_video(os.path.join(out_dir, f"{shift}_{seed + i}.mp4"), frames, success)
-            if progress:
-                wins = sum(r["success"] for r in records if r["shift"] == shift)
-                print(f"\r{shift}: {i + 1}/{episodes} episodes, {wins} successes", end="", flush=True)
+        lv = [None] if shift == "standard" else list(levels)            # standard has no strength
+        show = (lambda d: print(f"\r{shift}: {len(d)}/{episodes} episodes, {sum(e.info['success'] for e in d)} "
+                                f"successes", end="", flush=True)) if progress else None
+        for ep in run_condition(envs, policy, shift, episodes, seed, lv, exec_steps, videos, show):
+            records.append({"seed": ep.seed, "shift": shift, "level": ep.level, "task": list(ep.task),
+                            "success": bool(ep.info["success"]), "outcome": ep.info["outcome"], "steps": ep.env.steps})
+            if ep.frames:
+                write_video(os.path.join(out_dir, f"{shift}_{ep.seed}.mp4"), ep.frames, ep.info["success"])
         if progress:
             print()
-    rates = {}
-    pooled = [s for s in shifts if s != "standard"] or shifts             # LIBERO-Plus Overall: the shifts only
-    for shift in [*shifts, "overall"]:
-        sel = [r["success"] for r in records if r["shift"] in (pooled if shift == "overall" else [shift])]
-        lo, hi = wilson(sum(sel), len(sel))
-        rates[shift] = {"success": float(np.mean(sel)), "ci95": [lo, hi], "episodes": len(sel)}
-    report = {**(meta or {}), "episodes": records, "rates": rates, "level": level, "exec_steps": exec_steps}
+    report = {**(meta or {}), "episodes": records, "rates": rates(records, shifts), "levels": list(levels),
+              "exec_steps": exec_steps}
     tmp = os.path.join(out_dir, "report.json.tmp")
     with open(tmp, "w") as f:
         json.dump(report, f, indent=1)
@@ -110,12 +136,31 @@ def evaluate(policy, shifts, episodes, seed, level, exec_steps, out_dir, videos=
     return report
 
 
+def rates(records, shifts):
+    """Success per shift (pooled over levels, and per level) with its Wilson interval and outcome counts; Overall
+    pools the seven shifts, not standard, as LIBERO-Plus does."""
+    out, pooled = {}, [s for s in shifts if s != "standard"] or shifts
+    for shift in [*shifts, "overall"]:
+        mine = [r for r in records if r["shift"] in (pooled if shift == "overall" else [shift])]
+        wins = [r["success"] for r in mine]
+        by_level = {}
+        for r in mine:
+            by_level.setdefault(str(r["level"]), []).append(r["success"])
+        out[shift] = {"success": float(np.mean(wins)), "ci95": list(wilson(sum(wins), len(wins))),
+                      "episodes": len(wins), "levels": {k: float(np.mean(v)) for k, v in sorted(by_level.items())},
+                      "outcomes": {o: sum(r["outcome"] == o for r in mine) for o in sim.OUTCOMES}}
+    return out
+
+
 def print_table(report):
-    print("| condition | success | 95% CI | episodes |\n|---|---|---|---|")
+    levels = [str(x) for x in report["levels"]]
+    print("| condition | success | 95% CI | episodes | " + " | ".join(f"L{x}" for x in levels)
+          + " | " + " | ".join(sim.OUTCOMES) + " |\n" + "|---" * (4 + len(levels) + len(sim.OUTCOMES)) + "|")
     for shift, r in report["rates"].items():
         name = "**Overall**" if shift == "overall" else shift
+        per = [f"{100 * r['levels'][x]:.0f}" if x in r["levels"] else "" for x in levels]
         print(f"| {name} | {100 * r['success']:.1f} | {100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f} | "
-              f"{r['episodes']} |")
+              f"{r['episodes']} | " + " | ".join(per + [str(r["outcomes"][o]) for o in sim.OUTCOMES]) + " |")
 
 
 def compare(paths, chart=None):
@@ -124,9 +169,9 @@ def compare(paths, chart=None):
     episodes, and the difference last minus first label. Writes a bar chart PNG (OpenCV) when `chart` is given.
     Returns the table as markdown."""
     reports = [json.load(open(p)) for p in paths]
-    protocol = {(r.get("level"), r.get("exec_steps")) for r in reports}
+    protocol = {(tuple(r["levels"]), r["exec_steps"]) for r in reports}
     if len(protocol) > 1:
-        raise ValueError(f"reports of different protocols (level, exec_steps) {sorted(protocol)} cannot be pooled")
+        raise ValueError(f"reports of different protocols (levels, exec_steps) {sorted(protocol)} cannot be pooled")
     variants = list(dict.fromkeys(r["run"] for r in reports))           # first-seen order
     shifts = [s for s in [*sim.SHIFTS, "overall"] if all(s in r["rates"] for r in reports)]
     cell = {}
@@ -176,7 +221,7 @@ def chunk_latency(policies, obs, repeats=30):
     """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm, for each policy;
     the policies take turns, so that load from other processes hits them alike."""
     device = next(policies[0].parameters()).device
-    batch, sync = obs_to_batch(obs, device), (torch.cuda.synchronize if device.type == "cuda" else lambda: None)
+    batch, sync = obs_to_batch([obs], device), (torch.cuda.synchronize if device.type == "cuda" else lambda: None)
     times = [[] for _ in policies]
     for i in range(3 + repeats):                                         # 3 warm-up rounds
         for p, t in zip(policies, times):
@@ -233,7 +278,7 @@ def world_figure(policy, path, seed=VAL_SEED, t=20):
         frames.append(env.step(env.expert_action())[0])
     cams = lambda o: {"rgb": torch.from_numpy(o["rgb"]).permute(0, 3, 1, 2).float() / 255,  # noqa: E731
                       "K": torch.from_numpy(o["K"]), "viewmat": torch.from_numpy(o["viewmat"])}
-    batch = obs_to_batch(frames[t], "cpu")
+    batch = obs_to_batch([frames[t]], "cpu")
     policy = policy.eval()
     with torch.no_grad():
         world = policy.decode_world(policy.encode(batch), batch, torch.arange(1))
@@ -276,7 +321,7 @@ def after_training(ckpt_path, episodes):
     policy = model.Policy.from_checkpoint(ckpt)
     if episodes > 0:
         out_dir = os.path.join(os.path.dirname(ckpt_path), "eval")
-        print_table(evaluate(policy.deploy(), ["standard"], episodes, EVAL_SEED, 3, EXEC_STEPS, out_dir, videos=1,
+        print_table(evaluate(policy.deploy(), ["standard"], episodes, EVAL_SEED, LEVELS, EXEC_STEPS, out_dir, videos=1,
                              meta=report_meta(ckpt, ckpt_path)))
     if policy.head is not None:
         print("figure:", world_figure(policy, os.path.join(os.path.dirname(ckpt_path), "world.png")))
@@ -286,10 +331,12 @@ def main(argv=None):
     p = argparse.ArgumentParser(description="Evaluate a trained policy in closed loop.")
     p.add_argument("--shift", default="standard", help=f"one of {', '.join(sim.SHIFTS)}, or all")
     p.add_argument("--ckpt", default="runs/full/ckpt.pt", help="checkpoint written by train.py")
-    p.add_argument("--episodes", type=int, default=50, help="episodes per condition")
-    p.add_argument("--seed", type=int, default=EVAL_SEED, help="first episode seed")
-    p.add_argument("--level", type=int, default=3, help="shift strength 1-5")
+    p.add_argument("--expert", action="store_true", help="evaluate the scripted expert instead of a checkpoint")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per condition, spread over the levels")
+    p.add_argument("--seed", type=int, default=EVAL_SEED, help=f"first episode seed (validation: {VAL_SEED})")
+    p.add_argument("--level", type=int, default=None, help="one shift level 1-5 (default: 1-5 pooled)")
     p.add_argument("--exec-steps", type=int, default=EXEC_STEPS, help="actions executed per predicted chunk")
+    p.add_argument("--batch", type=int, default=50, help="episodes stepped together (1: one at a time)")
     p.add_argument("--videos", type=int, default=3, help="MP4s of the first episodes of each condition")
     p.add_argument("--out", default="", help="report folder (default: <ckpt folder>/eval_<shift>)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -310,13 +357,21 @@ def main(argv=None):
         return 0
     if args.shift != "all" and args.shift not in sim.SHIFTS:
         p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
-    if not 1 <= args.level <= 5:
-        p.error(f"--level must be in 1..5, got {args.level}")
-    if args.episodes < 1:
-        p.error(f"--episodes must be at least 1, got {args.episodes}")
-    if args.exec_steps < 1:
-        p.error(f"--exec-steps must be at least 1, got {args.exec_steps}")
+    for name, value, lo, hi in (("level", args.level, 1, 5), ("episodes", args.episodes, 1, None),
+                                ("exec-steps", args.exec_steps, 1, None), ("batch", args.batch, 1, None),
+                                ("videos", args.videos, 0, None)):
+        if value is not None and (value < lo or (hi is not None and value > hi)):
+            p.error(f"--{name} must be {f'in {lo}..{hi}' if hi else f'>= {lo}'}, got {value}")
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
+    levels = LEVELS if args.level is None else (args.level,)
+    shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
+    tag = f"eval_{args.shift}" + (f"_l{args.level}" if args.level else "")
+    if args.expert:
+        out = args.out or os.path.join("runs", "expert", tag)
+        report = evaluate(None, shifts, args.episodes, args.seed, levels, 1, out, args.videos, args.batch,
+                          meta={"variant": "expert", "run": "expert"})
+        print_table(report)
+        return 0
     try:
         ckpt = model.load_checkpoint(args.ckpt)
         policy = model.Policy.from_checkpoint(ckpt)
@@ -332,12 +387,13 @@ def main(argv=None):
     if args.latency:
         latency(policy, args.pi05_ckpt)
         return 0
-    shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
-    out = args.out or os.path.join(os.path.dirname(args.ckpt), f"eval_{args.shift}_l{args.level}")
-    report = evaluate(policy, shifts, args.episodes, args.seed, args.level, args.exec_steps, out, args.videos,
-                      meta=report_meta(ckpt, args.ckpt))
+    out = args.out or os.path.join(os.path.dirname(args.ckpt), tag)
+    t0 = time.perf_counter()
+    report = evaluate(policy, shifts, args.episodes, args.seed, levels, args.exec_steps, out, args.videos,
+                      args.batch, meta=report_meta(ckpt, args.ckpt))
     print_table(report)
-    print(f"report: {os.path.join(out, 'report.json')}")
+    print(f"report: {os.path.join(out, 'report.json')} ({len(report['episodes'])} episodes in "
+          f"{time.perf_counter() - t0:.0f} s, {args.batch} at a time)")
     return 0
 
 

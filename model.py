@@ -50,6 +50,7 @@ class ModelConfig:
     horizons: tuple = (2, 4, 6, 8)  # prediction horizons in control steps, len == n_pred_tokens
     field_size: int = 16            # Gaussians per view side, pixel-aligned with the image
     field_dim: int = 64             # channels C of the Gaussian feature field F^G
+    detach_image_features: bool = False  # sg[f^img] as well: the head's RGB terms do not train the policy's stem
     depth_min: float = 0.05         # metres, lower end of the bounded depth activation
     depth_max: float = 2.0          # metres, upper end of the bounded depth activation
     scale_log_range: float = 3.0    # Gaussian scale = one field-pixel footprint * exp(+-scale_log_range * tanh(.))
@@ -349,6 +350,7 @@ class WorldHead(nn.Module):
         grid = h_state.transpose(1, 2).unflatten(2, (g, g))  # (B, d, g, g), Grid(H^S)
         grid = grid[:, None] + self.view_emb[:, :, None, None]  # (B, V, d, g, g)
         field = self.d_state(grid.flatten(0, 1)).unflatten(0, (B, V))  # (B, V, C, f, f) F^G, eq:state_decode
+        img_feat = img_feat.detach() if cfg.detach_image_features else img_feat  # f^img: the stem's features
         img = self.img_proj(img_feat.flatten(0, 1))  # (B*V, C, g, g), projected before the (linear) resampling
         img = F.interpolate(img, size=(f, f), mode="bilinear", align_corners=False).unflatten(0, (B, V))  # (B,V,C,f,f)
         world = self.current(field, img, K, viewmat)

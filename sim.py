@@ -13,11 +13,7 @@ What lives here:
 Conventions (../shared/DESIGN.md): metres, seconds, radians; control at 10 Hz; cameras in the OpenCV convention
 (x right, y down, z forward), K in pixels with pixel centres at (j+0.5, i+0.5), viewmat world-to-camera;
 depth is camera-frame z in metres and a pixel with no surface is invalid; quaternions wxyz.
-
-    python sim.py --bench        # env steps/s with both views' RGB-D at 64x64
-    python sim.py --expert 100   # scripted-expert success rate per shift
 """
-import argparse
 import os
 import sys
 import time
@@ -30,50 +26,63 @@ if not os.environ.get("DISPLAY") and "MUJOCO_GL" not in os.environ:
 import mujoco  # noqa: E402
 
 SHIFTS = ("standard", "camera", "robot", "language", "light", "background", "noise", "layout")
+OUTCOMES = ("success", "wrong_object", "wrong_plate", "dropped", "timeout")
 VIEWS = ("agentview", "wrist")
 CONTROL_HZ = 10
 PHYSICS_DT = 0.004
 MAX_DELTA = 0.03        # m, the largest gripper displacement one action may ask for
 OPEN_Q = 0.045          # m, each finger's travel when open (gap 0.09 m)
 MAX_STEPS = 120         # episode step limit (12 s)
-HORIZONS = (2, 4, 6, 8)  # future prediction horizons in control steps, one per World Prediction Token
 
 OBJECTS = {"red cube": ("box", "0.02 0.02 0.02", "0.85 0.1 0.1 1"),
            "blue cylinder": ("cylinder", "0.02 0.02", "0.1 0.25 0.9 1")}
 PLATES = {"pink plate": "0.95 0.45 0.7 1", "green plate": "0.2 0.75 0.3 1"}
-DISTRACTORS = [("sphere", "0.02", "0.9 0.8 0.1 1"), ("box", "0.015 0.03 0.02", "0.6 0.3 0.8 1"),
-               ("cylinder", "0.025 0.015", "0.95 0.55 0.1 1")]
+CONFOUNDERS = [("sphere", "0.02", "0.9 0.8 0.1 1"), ("box", "0.015 0.03 0.02", "0.6 0.3 0.8 1"),
+               ("cylinder", "0.025 0.015", "0.95 0.55 0.1 1"), ("capsule", "0.015 0.015", "0.9 0.9 0.9 1"),
+               ("box", "0.025 0.015 0.015", "0.1 0.7 0.7 1")]  # layout lures, one more per level
 # Teaching scale: one task. Grounding which object and plate the instruction names was what a from-scratch
 # policy could not learn in a 30-minute CPU run (a 4-task version: policies went for either object alike).
-TASK = ("red cube", "pink plate")
-DEMO_FORMAT = "pickplace-demo/2"  # stored in every demo file; a cache of another format is collected again
+TASK = ("red cube", "pink plate")  # (object body, plate body), as named in the MJCF
+DEMO_FORMAT = "pickplace-demo/3"  # stored in every demo file; a cache of another format is collected again
 PLATE_RADIUS, PLATE_HALF_H, OBJ_HALF = 0.05, 0.004, 0.02
-# Train-time layout region (x range, y range) in metres; layout shifts place things outside it.
+# Train-time layout region (x range, y range) in metres; the layout shift displaces the task out of it.
 OBJ_REGION = ((-0.14, 0.14), (-0.16, -0.04))
 PLATE_REGION = ((-0.14, 0.14), (0.06, 0.16))
 GRIPPER_HOME, GRIPPER_JITTER = np.array([0.0, -0.05, 0.2]), 0.03
 AGENTVIEW = dict(azimuth=-90.0, elevation=50.0, distance=0.62, lookat=(0.0, 0.0, 0.0), fovy=45.0)
+# Training randomisation of the agentview (degrees, degrees, fraction of the distance): LIBERO's camera is fixed,
+# but a fixed camera makes the World State Tokens' ray embedding a constant that any camera shift takes out of
+# distribution. collect(camera_jitter=False) gives LIBERO's fixed camera.
+CAMERA_JITTER = dict(azimuth=3.0, elevation=2.0, distance=0.03)
+# Nominal strength of each shift per level L; a draw is U(0.8, 1.2) x nominal with a random sign.
+CAMERA_SHIFT = dict(azimuth=10.0, elevation=3.0, farther=0.1, nearer=0.04, pan=0.02, fovy=2.0)  # deg, deg, x, x, m, deg
+LIGHT_SHIFT = dict(azimuth=15.0, elevation=5.0, diffuse=0.12, ambient=0.15, tint=0.08)  # deg, deg, x, x, x
+NOISE_SHIFT = dict(blur=0.5, motion=2, zoom=0.03, fog=0.12, pixel=6.0)  # px sigma, px, zoom, share, std (0-255)
+LAYOUT_SHIFT = 0.02  # m beyond the training region per level
 
-# Language shift, by level: paraphrase, polite, question, irrelevant context, unseen synonyms.
 TRAIN_TEMPLATE = "put the {obj} on the {plate}"
-LANGUAGE_TEMPLATES = {1: "place the {obj} onto the {plate}", 2: "please put the {obj} on the {plate}",
-                      3: "could you put the {obj} on the {plate}?",
-                      4: "the lights are on and the room is quiet. put the {obj} on the {plate}",
-                      5: "move the {obj} onto the {plate}"}
-SYNONYMS = {"red cube": "crimson block", "blue cylinder": "azure can", "pink plate": "rose dish",
-            "green plate": "emerald dish"}
+LANGUAGE_TEMPLATES = {  # level: templates (one drawn per episode); level 5 also renames the object and plate
+    1: ["place the {obj} onto the {plate}", "move the {obj} to the {plate}", "set the {obj} on the {plate}"],
+    2: ["please put the {obj} on the {plate}", "kindly place the {obj} on the {plate}",
+        "put the {obj} on the {plate} please"],
+    3: ["could you put the {obj} on the {plate}?", "can you place the {obj} onto the {plate}?",
+        "would you move the {obj} to the {plate}?"],
+    4: ["the room is quiet. put the {obj} on the {plate}", "after lunch, put the {obj} on the {plate}",
+        "it is sunny today; please put the {obj} on the {plate}"],
+    5: ["put the {obj} on the {plate}", "place the {obj} onto the {plate}", "could you move the {obj} to the {plate}?"]}
+DESCRIPTIONS = {"red cube": ["crimson block", "small red box", "red square block"],
+                "pink plate": ["rose dish", "pink dish", "pinkish round plate"]}
 
 XML = """<mujoco model="pickplace">
   <option timestep="{dt}" integrator="implicitfast"/>
   <visual><quality shadowsize="0" offsamples="0"/><global offwidth="256" offheight="256"/></visual>
   <asset>
-    <texture name="checker" type="2d" builtin="checker" rgb1=".8 .8 .8" rgb2=".3 .3 .3" width="64" height="64"/>
-    <material name="checker" texture="checker" texrepeat="8 8"/>
-    <material name="plain"/>
+{textures}    <material name="plain"/>
   </asset>
   <default><geom friction="1.5 0.01 0.001" solref="0.01 1"/></default>
   <worldbody>
     <light name="key" pos="0.3 -0.3 1.2" dir="-0.25 0.25 -1" diffuse="0.7 0.7 0.7" ambient="0.3 0.3 0.3"/>
+    <light name="fill" pos="-0.4 0.3 1.0" dir="0.4 -0.3 -1" diffuse="0 0 0" ambient="0 0 0"/>
     <geom name="floor" type="plane" size="1.0 1.0 0.1" pos="0 0 -0.4" rgba="0.45 0.4 0.35 1" material="plain"/>
     <geom name="table" type="box" size="0.4 0.4 0.025" pos="0 0 -0.025" rgba="0.6 0.5 0.4 1" material="plain"/>
     <camera name="agentview" pos="0 -1 1" fovy="{fovy}"/>
@@ -101,20 +110,27 @@ XML = """<mujoco model="pickplace">
     <position joint="fr" kp="600" kv="10" forcerange="-12 12"/>
   </actuator>
 </mujoco>"""
+CHECKERS = {3: (0.8, 2), 4: (0.6, 4), 5: (0.4, 6)}  # background level: (dark square brightness, texrepeat)
 
 
-def _body_xml(n_distractors):
-    lines = []
-    for name, (shape, size, rgba) in OBJECTS.items():
-        lines.append(f'    <body name="{name}" pos="0 0 0.1"><freejoint/><geom type="{shape}" size="{size}" '
-                     f'rgba="{rgba}" mass="0.05"/></body>')
-    for name, rgba in PLATES.items():
-        lines.append(f'    <body name="{name}"><geom type="cylinder" size="{PLATE_RADIUS} {PLATE_HALF_H}" '
-                     f'pos="0 0 {PLATE_HALF_H}" rgba="{rgba}"/></body>')
-    for i, (shape, size, rgba) in enumerate(DISTRACTORS[:n_distractors]):
-        lines.append(f'    <body name="distractor{i}" pos="0 0 0.1"><freejoint/><geom type="{shape}" '
-                     f'size="{size}" rgba="{rgba}" mass="0.05"/></body>')
-    return "".join(line + "\n" for line in lines)
+def _scene_xml():
+    """The MJCF: every body of every shift and level; confounders unused at reset are parked under the table."""
+    tex = "".join(f'    <texture name="checker{lv}" type="2d" builtin="checker" rgb1="1 1 1" rgb2="{k} {k} {k}" '
+                  f'width="64" height="64"/>\n    <material name="checker{lv}" texture="checker{lv}" '
+                  f'texrepeat="{r} {r}"/>\n' for lv, (k, r) in CHECKERS.items())
+    bodies = [f'<body name="{name}" pos="0 0 0.1"><freejoint/><geom type="{shape}" size="{size}" rgba="{rgba}" '
+              f'mass="0.05"/></body>' for name, (shape, size, rgba) in OBJECTS.items()]
+    bodies += [f'<body name="{name}"><geom type="cylinder" size="{PLATE_RADIUS} {PLATE_HALF_H}" '
+               f'pos="0 0 {PLATE_HALF_H}" rgba="{rgba}"/></body>' for name, rgba in PLATES.items()]
+    bodies += [f'<body name="confounder{i}" pos="0 0 -0.2"><freejoint/><geom type="{shape}" size="{size}" '
+               f'rgba="{rgba}" mass="0.05"/></body>' for i, (shape, size, rgba) in enumerate(CONFOUNDERS)]
+    return XML.format(dt=PHYSICS_DT, fovy=AGENTVIEW["fovy"], open_q=OPEN_Q, textures=tex,
+                      bodies="".join(f"    {b}\n" for b in bodies))
+
+
+def _draw(rng, nominal):
+    """A shift magnitude: U(0.8, 1.2) x nominal with a random sign."""
+    return rng.choice([-1.0, 1.0]) * rng.uniform(0.8, 1.2) * nominal
 
 
 def look_at(azimuth, elevation, distance, lookat):
@@ -216,76 +232,112 @@ class PickPlaceEnv:
     Observation dict: "rgb" (V,H,W,3) uint8, "depth" (V,H,W) float32 camera z in metres, "valid" (V,H,W) bool
     (a surface was hit), "K" (V,3,3), "viewmat" (V,4,4) world-to-camera OpenCV, "state" (4,), "instruction" str;
     V = 2 views ("agentview", "wrist"); the wrist camera moves with the gripper, so its viewmat changes per step.
-    Success: the named object's centre lies within 0.04 m (xy) of the named plate's centre, its bottom within
-    0.01 m of the plate top, it moves slower than 0.05 m/s and no finger touches it. terminated = success;
-    truncated after 120 steps. reward = 1.0 on success else 0.0.
-    Shifts (zero-shot, never in training), `level` 1-5 scales their strength:
-      camera      agentview orbits by +-6*level deg azimuth, +-3*level deg elevation, distance *(1 +- 0.06*level)
-      robot       initial gripper offset of 0.03 + 0.02*level m from home (training: within +-0.03 m)
-      language    level 1 paraphrase, 2 polite, 3 question, 4 irrelevant context, 5 unseen synonyms
-      light       key light rotated 12-18 deg per level about z, intensity *(1 +- 0.12*level), colour tint 0.1*level
-      background  table and floor colours resampled; level >= 3 puts a checker texture on the table
-      noise       agentview RGB only: Gaussian noise std 4*level, blur 2*level-1 px, fog 0.1*level toward grey
-      layout      objects and plates outside the training region (regions swapped and widened by 0.02*level m),
-                  plus min(3, level // 2 + 1) extra distractor objects
+    reset -> (obs, info) with info["task"] = (object body, plate body); step -> (obs, reward, terminated,
+    truncated, info). Success: the named object's centre lies within 0.04 m (xy) of the named plate's centre, its
+    bottom within 0.01 m of the plate top, it moves slower than 0.05 m/s and no finger touches it; terminated =
+    success, truncated after 120 steps, reward 1.0 on success. The last step's info["outcome"] is one of OUTCOMES,
+    read from where the objects ended: success, wrong_plate (the object rests on another plate), wrong_object
+    (another object rests on a plate), dropped (the object was lifted 2 cm, then let go elsewhere), timeout.
+
+    Shifts (never in training), level L = 1..5; each draw is U(0.8, 1.2) x the nominal value with a random sign
+    (CAMERA_SHIFT etc.); a reset whose task object or plate would leave the agentview (3-pixel margin) is drawn
+    again. Each is named with its LIBERO-Plus counterpart:
+      camera      (camera viewpoints: the agentview orbits, up to +-75 deg, 1.15-2x distance, +-10 deg pan/tilt,
+                  wrist fixed) agentview azimuth +-10L deg, elevation +-3L deg, distance x(1 + 0.1L) or
+                  x(1 - 0.04L), look-at offset 0.02L m (pan), fovy +-2L deg; the wrist camera never moves
+      robot       (robot initial states) initial gripper offset of 0.03 + 0.02L m from home (training +-0.03 m)
+      language    (language variations: rewrites, added context, synonyms) three templates per level: 1
+                  paraphrase, 2 polite, 3 question, 4 irrelevant context, 5 descriptive names of object and plate
+                  ("crimson block", "rose dish"); with one task it tests robustness to rephrasing only
+      light       (light conditions) key light turned 15L deg about z and 5L deg in elevation, diffuse
+                  x(1 +- 0.12L), ambient x(1 +- 0.15L), colour tint 0.08L; from level 4 a second light
+      background  (background textures) 1: the table tinted; 2: random table and floor colours, none close to an
+                  object or plate colour; 3-5: checker textures of rising contrast and falling square size
+      noise       (sensor noise, agentview only) one corruption per episode: Gaussian blur (sigma 0.5L px),
+                  motion blur (2L + 1 px), zoom blur (x(1 + 0.03L)), fog (0.12L toward grey with depth) or pixel
+                  noise (std 6L of 255)
+      layout      (layout: confounding objects, displaced targets) the arrangement and carry direction kept;
+                  L confounders as lures in the object region, or the object (and half the time its plate)
+                  moved 0.02L m beyond its training region (left, right, front or into the gap); both from L4
     """
 
-    def __init__(self, shift="standard", level=3, image_size=64):
-        if shift not in SHIFTS:
-            raise ValueError(f"unknown shift {shift!r}; valid shifts: {', '.join(SHIFTS)}")
-        if not (isinstance(level, int) and 1 <= level <= 5):
-            raise ValueError(f"level must be an integer in 1..5, got {level!r}")
-        self.shift, self.level, self.size = shift, level, int(image_size)
-        n_distractors = min(3, level // 2 + 1) if shift == "layout" else 0
-        xml = XML.format(dt=PHYSICS_DT, fovy=AGENTVIEW["fovy"], open_q=OPEN_Q, bodies=_body_xml(n_distractors))
-        self.model = mujoco.MjModel.from_xml_string(xml)
+    def __init__(self, shift="standard", level=3, image_size=64, camera_jitter=False):
+        self.size, self.camera_jitter = int(image_size), camera_jitter
+        self._configure(shift, level)
+        self.model = mujoco.MjModel.from_xml_string(_scene_xml())
         self.data = mujoco.MjData(self.model)
         self.renderer = RGBDRenderer(self.model, self.size)
         self.n_substeps = round(1.0 / CONTROL_HZ / PHYSICS_DT)
         m, name2id = self.model, lambda kind, n: mujoco.mj_name2id(self.model, kind, n)
         self.cam_ids = [name2id(mujoco.mjtObj.mjOBJ_CAMERA, v) for v in VIEWS]
         self.body = {n: name2id(mujoco.mjtObj.mjOBJ_BODY, n) for n in [*OBJECTS, *PLATES, "finger_l", "finger_r"]}
-        self.distractors = [name2id(mujoco.mjtObj.mjOBJ_BODY, f"distractor{i}") for i in range(n_distractors)]
+        self.confounders = [name2id(mujoco.mjtObj.mjOBJ_BODY, f"confounder{i}") for i in range(len(CONFOUNDERS))]
         self.finger_geoms = {int(g) for g in np.flatnonzero(np.isin(m.geom_bodyid,
                                                                     [self.body["finger_l"], self.body["finger_r"]]))}
         self.geom = {n: name2id(mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("table", "floor")}
-        self.mat = {n: name2id(mujoco.mjtObj.mjOBJ_MATERIAL, n) for n in ("plain", "checker")}
-        self.defaults = {"light_dir": m.light_dir.copy(), "light_diffuse": m.light_diffuse.copy(),
-                         "geom_rgba": m.geom_rgba.copy()}
+        self.mat = {n: name2id(mujoco.mjtObj.mjOBJ_MATERIAL, n) for n in ["plain", *(f"checker{k}" for k in CHECKERS)]}
+        self.defaults = {k: getattr(m, k).copy() for k in ("light_dir", "light_diffuse", "light_ambient", "geom_rgba")}
         self.rng = self.shift_rng = np.random.default_rng(0)
-        self.steps = 0
+        self.steps, self.corruption = 0, None
+
+    def _configure(self, shift, level):
+        if shift not in SHIFTS:
+            raise ValueError(f"unknown shift {shift!r}; valid shifts: {', '.join(SHIFTS)}")
+        if not (isinstance(level, int) and 1 <= level <= 5):
+            raise ValueError(f"level must be an integer in 1..5, got {level!r}")
+        self.shift, self.level = shift, level
 
     # ---------------------------------------------------------------- reset: sample a layout and a shift
-    def reset(self, seed=None):
-        # Two streams: the layout draws from rng, the shift from shift_rng, so a seed gives the same layout
-        # under every appearance shift and the conditions compare episode by episode.
-        self.rng, self.shift_rng = np.random.default_rng(seed), np.random.default_rng([seed or 0, 1])
+    def reset(self, seed=None, options=None):
+        """options: {"shift": ..., "level": ...} to change them for this and later episodes."""
+        options = options or {}
+        self._configure(options.get("shift", self.shift), options.get("level", self.level))
+        # Three streams: the layout draws from rng, the shift from shift_rng, the training jitter from its own
+        # ([seed, 2] is collect's action noise), so a seed gives the same layout under every shift and the
+        # conditions compare episode by episode.
+        self.shift_rng, jitter_rng = np.random.default_rng([seed or 0, 1]), np.random.default_rng([seed or 0, 3])
+        for _ in range(100):                                             # until the task is in view: the same
+            self.rng = np.random.default_rng(seed)                       # layout draws, new shift draws
+            self._sample(jitter_rng)
+            if self._task_visible():
+                break
+        else:
+            raise RuntimeError(f"no {self.shift} level {self.level} layout of seed {seed} keeps the task in view")
+        for _ in range(10):                                              # let objects settle on the table
+            mujoco.mj_step(self.model, self.data)
+        self.steps, self.phase, self.phase_steps, self.lifted = 0, "reach", 0, False
+        info = {"success": False, "instruction": self.instruction, "task": TASK, "shift": self.shift,
+                "level": self.level}
+        return self._obs(), info
+
+    def _sample(self, jitter_rng):
         m, d, rng, srng, lvl = self.model, self.data, self.rng, self.shift_rng, self.level
         mujoco.mj_resetData(m, d)
-        m.light_dir[:], m.light_diffuse[:], m.geom_rgba[:] = (self.defaults[k] for k in
-                                                              ("light_dir", "light_diffuse", "geom_rgba"))
+        for k, v in self.defaults.items():
+            getattr(m, k)[:] = v
         m.geom_matid[self.geom["table"]] = self.mat["plain"]
-        self.target_obj, self.target_plate = TASK
-
         cam = dict(AGENTVIEW)
+        if self.camera_jitter:                                           # training only, see CAMERA_JITTER
+            j = {k: jitter_rng.uniform(-v, v) for k, v in CAMERA_JITTER.items()}
+            cam.update(azimuth=cam["azimuth"] + j["azimuth"], elevation=cam["elevation"] + j["elevation"],
+                       distance=cam["distance"] * (1 + j["distance"]))
         if self.shift == "camera":
-            cam["azimuth"] += srng.choice([-1, 1]) * 6.0 * lvl
-            cam["elevation"] += srng.choice([-1, 1]) * 3.0 * lvl
-            cam["distance"] *= 1 + srng.choice([-1, 1]) * 0.06 * lvl
+            s, pan = CAMERA_SHIFT, srng.uniform(0, 2 * np.pi)
+            cam["azimuth"] += _draw(srng, s["azimuth"] * lvl)
+            cam["elevation"] = float(np.clip(cam["elevation"] + _draw(srng, s["elevation"] * lvl), 20, 85))
+            far, size = srng.random() < 0.5, abs(_draw(srng, lvl))
+            cam["distance"] *= 1 + s["farther"] * size if far else 1 - s["nearer"] * size
+            r = abs(_draw(srng, s["pan"] * lvl))
+            cam["lookat"] = (r * np.cos(pan), r * np.sin(pan), 0.0)
+            cam["fovy"] += _draw(srng, s["fovy"] * lvl)
         m.cam_pos[self.cam_ids[0]], m.cam_quat[self.cam_ids[0]] = look_at(
             cam["azimuth"], cam["elevation"], cam["distance"], cam["lookat"])
+        m.cam_fovy[self.cam_ids[0]] = cam["fovy"]
         if self.shift == "light":
-            rot = np.radians(srng.uniform(12, 18) * lvl)
-            c, s = np.cos(rot), np.sin(rot)
-            m.light_dir[0] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ m.light_dir[0]
-            tint = 1 + 0.1 * lvl * srng.uniform(-1, 1, 3)
-            m.light_diffuse[0] = np.clip(m.light_diffuse[0] * (1 + srng.choice([-1, 1]) * 0.12 * lvl) * tint, 0, 1)
+            self._light(srng, lvl)
         if self.shift == "background":
-            for g in ("table", "floor"):
-                m.geom_rgba[self.geom[g], :3] = srng.uniform(0.1, 0.9, 3)
-            if lvl >= 3:
-                m.geom_matid[self.geom["table"]] = self.mat["checker"]
-
+            self._background(srng, lvl)
+        self.corruption = self._corruption(srng, lvl) if self.shift == "noise" else None
         self._place_layout()
         home = GRIPPER_HOME + rng.uniform(-GRIPPER_JITTER, GRIPPER_JITTER, 3)
         if self.shift == "robot":
@@ -295,24 +347,54 @@ class PickPlaceEnv:
         d.qpos[3:5] = OPEN_Q
         d.ctrl[:3], d.ctrl[3:5] = d.qpos[:3], OPEN_Q
         mujoco.mj_forward(m, d)
-        for _ in range(10):                                              # let objects settle on the table
-            mujoco.mj_step(m, d)
+        template, names = TRAIN_TEMPLATE, {}
+        if self.shift == "language":
+            template = srng.choice(LANGUAGE_TEMPLATES[lvl])
+            names = {k: srng.choice(v) for k, v in DESCRIPTIONS.items()} if lvl == 5 else {}
+        obj, plate = TASK
+        self.instruction = template.format(obj=names.get(obj, obj), plate=names.get(plate, plate))
 
-        template = LANGUAGE_TEMPLATES[lvl] if self.shift == "language" else TRAIN_TEMPLATE
-        words = SYNONYMS if self.shift == "language" and lvl == 5 else {}
-        self.instruction = template.format(obj=words.get(self.target_obj, self.target_obj),
-                                           plate=words.get(self.target_plate, self.target_plate))
-        self.steps, self.phase, self.phase_steps = 0, "reach", 0
-        return self._obs(), {"success": False, "instruction": self.instruction}
+    def _light(self, srng, lvl):
+        m, s = self.model, LIGHT_SHIFT
+        az, el = np.radians(_draw(srng, s["azimuth"] * lvl)), np.radians(_draw(srng, s["elevation"] * lvl))
+        x, y, z = m.light_dir[0]
+        r, heading = np.hypot(x, y), np.arctan2(y, x) + az
+        tilt = np.arctan2(-z, r) + el                                    # the light's angle below the horizon
+        m.light_dir[0] = [np.cos(tilt) * np.cos(heading), np.cos(tilt) * np.sin(heading), -np.sin(tilt)]
+        tint = 1 + s["tint"] * lvl * srng.uniform(-1, 1, 3)
+        m.light_diffuse[0] = np.clip(m.light_diffuse[0] * (1 + _draw(srng, s["diffuse"] * lvl)) * tint, 0, 1)
+        m.light_ambient[0] = np.clip(m.light_ambient[0] * (1 + _draw(srng, s["ambient"] * lvl)), 0, 1)
+        if lvl >= 4:                                                     # a second, coloured light
+            m.light_diffuse[1] = 0.15 * (lvl - 3) * srng.uniform(0.5, 1.0, 3)
+
+    def _background(self, srng, lvl):
+        m, table, floor = self.model, self.geom["table"], self.geom["floor"]
+        if lvl == 1:                                                     # the default table, tinted
+            m.geom_rgba[table, :3] = np.clip(m.geom_rgba[table, :3] * srng.uniform(0.85, 1.15, 3), 0, 1)
+            return
+        dark = CHECKERS[lvl][0] if lvl in CHECKERS else 1.0              # the checker's darker squares
+        scene = [np.array(c.split()[:3], float) for c in [*(o[2] for o in OBJECTS.values()), *PLATES.values()]]
+        for g in (table, floor):
+            for _ in range(1000):                                        # no colour that camouflages the task
+                c = srng.uniform(0.1, 0.9, 3)
+                if all(np.linalg.norm(k * c - o) > 0.3 for o in scene for k in (1.0, dark)):
+                    break
+            m.geom_rgba[g, :3] = c
+        if lvl in CHECKERS:
+            m.geom_matid[table] = self.mat[f"checker{lvl}"]
+
+    def _corruption(self, srng, lvl):
+        kind = str(srng.choice(list(NOISE_SHIFT)))
+        return kind, NOISE_SHIFT[kind] * lvl * srng.uniform(0.8, 1.2), srng.uniform(0, np.pi)
 
     def _place_layout(self):
-        """Objects and plates at random non-overlapping spots (training region, or outside it under layout)."""
-        rng, obj_region, plate_region = self.rng, OBJ_REGION, PLATE_REGION
-        if self.shift == "layout":                                       # swap the halves and widen them
-            w = 0.02 * self.level
-            obj_region = ((-0.16 - w, 0.16 + w), (0.06, 0.16 + w))
-            plate_region = ((-0.16 - w, 0.16 + w), (-0.18 - w, -0.06))
-        placed = []
+        """Objects and plates at random non-overlapping spots of their training regions; under the layout shift
+        lures join the object region and/or the task object (and plate) move beyond theirs."""
+        rng, srng, lvl, placed = self.rng, self.shift_rng, self.level, []
+        lures, displaced = 0, False
+        if self.shift == "layout":
+            mode = "both" if lvl >= 4 else srng.choice(["lures", "displaced"])
+            lures, displaced = (lvl if mode != "displaced" else 0), mode != "lures"
 
         def sample(region, clearance):
             for _ in range(1000):
@@ -322,17 +404,38 @@ class PickPlaceEnv:
                     return p
             raise RuntimeError("could not place the layout without overlaps")
 
-        for name in PLATES:
-            self.model.body_pos[self.body[name]] = [*sample(plate_region, PLATE_RADIUS + 0.005), 0.0]
-        for name in OBJECTS:
-            self._set_free(self.body[name], sample(obj_region, 0.04), rng.uniform(-np.pi, np.pi))
-        free_region = ((-0.25, 0.25), (-0.2, 0.2))
-        for b in self.distractors:
-            self._set_free(b, sample(free_region, 0.04), rng.uniform(-np.pi, np.pi))
+        regions = {name: PLATE_REGION for name in PLATES} | {name: OBJ_REGION for name in OBJECTS}
+        if displaced:                                                    # beyond the training region by d
+            d, (ox, oy), (px, py) = abs(_draw(srng, LAYOUT_SHIFT * lvl)), OBJ_REGION, PLATE_REGION
+            band = lambda edge, out: (edge + out * d, edge + out * (d + 0.01))[::out]  # noqa: E731  1 cm wide
+            regions[TASK[0]] = {"left": (band(ox[0], -1), oy), "right": (band(ox[1], 1), oy),
+                                "front": (ox, band(oy[0], -1)), "gap": (ox, (oy[1], py[0]))}[srng.choice(
+                                    ["left", "right", "front", "gap"])]
+            if srng.random() < 0.5:                                      # the plate too, sideways
+                regions[TASK[1]] = (band(px[1], 1) if srng.random() < 0.5 else band(px[0], -1), py)
+        for name in (TASK[1], *[p for p in PLATES if p != TASK[1]]):
+            self.model.body_pos[self.body[name]] = [*sample(regions[name], PLATE_RADIUS + 0.005), 0.0]
+        for name in (TASK[0], *[o for o in OBJECTS if o != TASK[0]]):
+            self._set_free(self.body[name], sample(regions[name], 0.032 if lures else 0.04), rng.uniform(-np.pi, np.pi))
+        for i, b in enumerate(self.confounders):
+            if i < lures:
+                self._set_free(b, sample(OBJ_REGION, 0.032), srng.uniform(-np.pi, np.pi))
+            else:                                                        # parked, out of every view
+                self._set_free(b, (0.1 * i - 0.2, 0.0), 0.0, z=-0.35)
 
-    def _set_free(self, body_id, xy, yaw):
+    def _set_free(self, body_id, xy, yaw, z=0.03):
         adr = self.model.jnt_qposadr[self.model.body_jntadr[body_id]]
-        self.data.qpos[adr:adr + 7] = [*xy, 0.03, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        self.data.qpos[adr:adr + 7] = [*xy, z, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+
+    def _task_visible(self, margin=3):
+        """The task object's centre and the plate's rim project inside the agentview image."""
+        K, viewmat = self.cameras()
+        obj, plate = (self.data.xpos[self.body[n]] for n in TASK)
+        angle = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+        pts = np.vstack([obj, plate + PLATE_RADIUS * np.stack([np.cos(angle), np.sin(angle), 0 * angle], 1)])
+        cam = pts @ viewmat[0, :3, :3].T + viewmat[0, :3, 3]
+        uv = cam[:, :2] / cam[:, 2:] * K[0, [0, 1], [0, 1]] + K[0, :2, 2]
+        return bool((cam[:, 2] > 0).all() and (uv >= margin).all() and (uv <= self.size - margin).all())
 
     # ---------------------------------------------------------------- step
     def step(self, action):
@@ -348,8 +451,11 @@ class PickPlaceEnv:
         for _ in range(self.n_substeps):
             mujoco.mj_step(self.model, d)
         self.steps += 1
+        self.lifted |= bool(d.xpos[self.body[TASK[0]], 2] - OBJ_HALF > 0.02)
         success = self.success()
-        return self._obs(), float(success), success, self.steps >= MAX_STEPS and not success, {"success": success}
+        truncated = self.steps >= MAX_STEPS and not success
+        info = {"success": success, **({"outcome": self.outcome()} if success or truncated else {})}
+        return self._obs(), float(success), success, truncated, info
 
     def state(self):
         return np.array([*self.data.qpos[:3], self.data.qpos[3] + self.data.qpos[4]], dtype=np.float32)
@@ -362,12 +468,28 @@ class PickPlaceEnv:
                 return True
         return False
 
+    def _rests_on(self, body_id, plate, tol=0.04):
+        d = self.data
+        xy_err = np.linalg.norm(d.xpos[body_id, :2] - d.xpos[self.body[plate], :2])
+        low = d.xpos[body_id, 2] < 2 * PLATE_HALF_H + OBJ_HALF + 0.01    # bottom near the plate top
+        return bool(xy_err < tol and low and np.linalg.norm(d.cvel[body_id, 3:]) < 0.05)
+
     def success(self):
-        d, obj, plate = self.data, self.body[self.target_obj], self.body[self.target_plate]
-        xy_err = np.linalg.norm(d.xpos[obj, :2] - d.xpos[plate, :2])
-        height_err = abs(d.xpos[obj, 2] - OBJ_HALF - 2 * PLATE_HALF_H)
-        speed = np.linalg.norm(d.cvel[obj, 3:])
-        return bool(xy_err < 0.04 and height_err < 0.01 and speed < 0.05 and not self._touching_fingers(obj))
+        obj = self.body[TASK[0]]
+        height_err = abs(self.data.xpos[obj, 2] - OBJ_HALF - 2 * PLATE_HALF_H)
+        return self._rests_on(obj, TASK[1]) and height_err < 0.01 and not self._touching_fingers(obj)
+
+    def outcome(self):
+        """Where the objects ended (one of OUTCOMES)."""
+        obj = self.body[TASK[0]]
+        others = [self.body[o] for o in OBJECTS if o != TASK[0]] + self.confounders
+        if self.success():
+            return "success"
+        if any(self._rests_on(obj, p, PLATE_RADIUS) for p in PLATES if p != TASK[1]):
+            return "wrong_plate"
+        if any(self._rests_on(b, p, PLATE_RADIUS) for b in others for p in PLATES):
+            return "wrong_object"
+        return "dropped" if self.lifted and not self._touching_fingers(obj) else "timeout"
 
     # ---------------------------------------------------------------- rendering
     def cameras(self):
@@ -381,8 +503,8 @@ class PickPlaceEnv:
         views = [self.renderer.render(self.data, cam, segmentation) for cam in self.cam_ids]
         rgb, depth = np.stack([v[0] for v in views]), np.stack([v[1] for v in views])
         valid = depth < 0.99 * self.renderer.far                         # nothing hit: the far clipping plane
-        if self.shift == "noise":
-            rgb[0] = corrupt(rgb[0], depth[0], self.level, self.shift_rng)
+        if self.corruption is not None:
+            rgb[0] = corrupt(rgb[0], depth[0], *self.corruption, self.shift_rng)
         if not segmentation:
             return rgb, depth, valid
         geom = np.stack([v[2] for v in views])                           # (V, H, W) geom id, -1 where none
@@ -404,8 +526,8 @@ class PickPlaceEnv:
         """Next expert action: reach above the object, descend, close, lift, carry, lower, release, retreat."""
         d = self.data
         tcp, gap = d.qpos[:3].copy(), d.qpos[3] + d.qpos[4]
-        obj = d.xpos[self.body[self.target_obj]].copy()
-        plate = d.xpos[self.body[self.target_plate]].copy()
+        obj = d.xpos[self.body[TASK[0]]].copy()
+        plate = d.xpos[self.body[TASK[1]]].copy()
         grip, self.phase_steps = -1.0, self.phase_steps + 1
         near = lambda goal, tol=0.006: np.linalg.norm(goal - tcp) < tol  # noqa: E731
         grasped = gap < 2 * OBJ_HALF + 0.004 and np.linalg.norm(obj - tcp) < 0.03
@@ -444,32 +566,48 @@ class PickPlaceEnv:
         return np.array([*np.clip(goal - tcp, -MAX_DELTA, MAX_DELTA), grip])
 
 
-def corrupt(rgb, depth, level, rng):
-    """Sensor corruption of one view (the noise shift): fog toward grey with depth, blur, Gaussian noise."""
+def corrupt(rgb, depth, kind, strength, angle, rng):
+    """One view's sensor corruption (the noise shift): kind in NOISE_SHIFT at `strength`; angle: motion blur's."""
     import cv2
     img = rgb.astype(np.float32)
-    fog = np.clip(0.1 * level * depth / max(float(depth.max()), 1e-6), 0, 1)[..., None]
-    img = img * (1 - fog) + 180.0 * fog
-    k = 2 * level - 1
-    img = cv2.GaussianBlur(img, (k, k), 0) if k > 1 else img
-    img = img + rng.normal(0, 4.0 * level, img.shape)
+    if kind == "blur":                                                   # Gaussian blur, sigma in pixels
+        img = cv2.GaussianBlur(img, (0, 0), strength)
+    elif kind == "motion":                                               # a line kernel of 2 * strength + 1 px
+        n = 2 * int(round(strength)) + 1
+        kernel = np.zeros((n, n), np.float32)
+        c, r = n // 2, n // 2 * np.array([np.cos(angle), np.sin(angle)])
+        cv2.line(kernel, (int(c - r[0]), int(c - r[1])), (int(c + r[0]), int(c + r[1])), 1.0, 1)
+        img = cv2.filter2D(img, -1, kernel / kernel.sum())
+    elif kind == "zoom":                                                 # the mean of zooms up to 1 + strength
+        h, w = img.shape[:2]
+        zooms = [cv2.resize(img, None, fx=z, fy=z)[int((z - 1) * h / 2):, int((z - 1) * w / 2):][:h, :w]
+                 for z in np.linspace(1, 1 + strength, 5)]
+        img = np.mean(zooms, 0)
+    elif kind == "fog":                                                  # toward grey, more with depth
+        fog = np.clip(strength * depth / max(float(depth.max()), 1e-6), 0, 1)[..., None]
+        img = img * (1 - fog) + 180.0 * fog
+    else:                                                                # pixel noise, std in 0-255 units
+        img = img + rng.normal(0, strength, img.shape)
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
 # -------------------------------------------------------------------- demos with exact supervision targets
-def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_noise=0.004, verbose=True):
+def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_noise=0.004, camera_jitter=True,
+            verbose=True):
     """Run the expert (executing its action plus Gaussian noise, storing the clean action, DART style) and cache
     one npz per successful episode under out_dir. Returns the list of episode files. Seeds seed, seed+1, ...
+    camera_jitter: the agentview jitters by CAMERA_JITTER between episodes (False: LIBERO's fixed camera).
 
     Per step t (T steps): rgb (T,V,H,W,3) uint8, depth (T,V,H,W) float32 m, valid (T,V,H,W) bool, seg (T,V,H,W)
     int16 body id (-1 none), K (T,V,3,3), viewmat (T,V,4,4), state (T,4), action (T,4), poses (T,nbody,7)
     world pos + quat wxyz of every body; instruction str. Failed expert episodes are skipped (and counted).
     """
     os.makedirs(out_dir, exist_ok=True)
-    env, files, failed, t0 = PickPlaceEnv("standard", image_size=image_size), [], 0, time.time()
+    env = PickPlaceEnv("standard", image_size=image_size, camera_jitter=camera_jitter)
+    files, failed, t0, fmt = [], 0, time.time(), f"{DEMO_FORMAT} camera_jitter={int(camera_jitter)}"
     for ep in range(n_episodes):
         path = os.path.join(out_dir, f"ep_{seed + ep:06d}.npz")
-        if os.path.exists(path) and _demo_format(path) == DEMO_FORMAT:
+        if os.path.exists(path) and _demo_format(path) == fmt:
             files.append(path)
             continue
         obs, _ = env.reset(seed=seed + ep)
@@ -489,7 +627,7 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
         steps.append({**obs, "action": np.array([0, 0, 0, -1], np.float32)})  # resting frame: hold, open
         arrays = {k: np.stack([s[k] for s in steps]) for k in steps[0] if k != "instruction"}
         tmp = path + ".tmp.npz"
-        np.savez(tmp, instruction=obs["instruction"], format=DEMO_FORMAT, **arrays)
+        np.savez(tmp, instruction=obs["instruction"], format=fmt, **arrays)
         os.replace(tmp, path)                                            # an interrupted run leaves no half file
         files.append(path)
         if verbose and ((ep + 1) % 20 == 0 or ep + 1 == n_episodes):
@@ -556,49 +694,3 @@ def load_demos(files):
     """Episodes as a list of dicts of arrays (see collect), loaded into memory."""
     return [{k: (str(v) if k == "instruction" else v) for k, v in np.load(f).items() if k != "format"}
             for f in files]
-
-
-def _bench(image_size, n_steps=300):
-    env = PickPlaceEnv("standard", image_size=image_size)
-    env.reset(seed=0)
-    rng, t0 = np.random.default_rng(0), time.perf_counter()
-    for i in range(n_steps):
-        _, _, term, trunc, _ = env.step(np.r_[rng.uniform(-0.02, 0.02, 3), rng.uniform(-1, 1)])
-        if term or trunc:
-            env.reset(seed=i)
-    dt = (time.perf_counter() - t0) / n_steps
-    t0 = time.perf_counter()
-    for _ in range(n_steps):
-        env.render(segmentation=True)
-    seg_dt = (time.perf_counter() - t0) / n_steps
-    print(f"| {image_size}x{image_size} | {1 / dt:8.0f} | {dt * 1e3:8.2f} | {seg_dt * 1e3:8.2f} |")
-
-
-def _expert_rates(n_episodes, level):
-    print(f"| shift | expert success ({n_episodes} episodes, level {level}) | mean steps |\n|---|---|---|")
-    for shift in SHIFTS:
-        env, wins, lengths = PickPlaceEnv(shift, level=level), 0, []
-        for ep in range(n_episodes):
-            env.reset(seed=1_000_000 + ep)
-            done = False
-            while not done:
-                _, _, term, trunc, info = env.step(env.expert_action())
-                done = term or trunc
-            wins += info["success"]
-            lengths.append(env.steps)
-        print(f"| {shift} | {wins / n_episodes:.0%} | {np.mean(lengths):.1f} |", flush=True)
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--bench", action="store_true", help="env steps/s with both views' RGB-D")
-    parser.add_argument("--expert", type=int, default=0, metavar="N", help="expert success over N episodes per shift")
-    parser.add_argument("--level", type=int, default=3, help="shift level 1-5 for --expert")
-    args = parser.parse_args()
-    if args.bench:
-        print("| image | env steps/s (physics + RGB-D, 2 views) | ms/step | ms RGB-D + segmentation |")
-        print("|---|---|---|---|")
-        for size in (64, 128):
-            _bench(size)
-    if args.expert:
-        _expert_rates(args.expert, args.level)

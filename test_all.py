@@ -141,11 +141,24 @@ def test_demo_cache_of_another_format_is_collected_again(tmp_path):
     np.savez(path, **{k: v for k, v in fresh.items() if k != "format"})  # a cache from before DEMO_FORMAT
     assert "format" not in np.load(path).files
     sim.collect(1, seed=7, out_dir=str(tmp_path), verbose=False)
-    assert str(np.load(path)["format"]) == sim.DEMO_FORMAT               # collected again, same episode
+    assert str(np.load(path)["format"]) == f"{sim.DEMO_FORMAT} camera_jitter=1"  # collected again, same episode
     stamp = os.stat(path).st_mtime_ns
     sim.collect(1, seed=7, out_dir=str(tmp_path), verbose=False)
     assert os.stat(path).st_mtime_ns == stamp                            # a current cache is reused
     np.testing.assert_array_equal(np.load(path)["action"], fresh["action"])
+    sim.collect(1, seed=7, out_dir=str(tmp_path), camera_jitter=False, verbose=False)
+    assert str(np.load(path)["format"]) == f"{sim.DEMO_FORMAT} camera_jitter=0"  # another camera: collected again
+
+
+def test_training_camera_jitter_moves_the_agentview_only():
+    fixed, jittered = sim.PickPlaceEnv(), sim.PickPlaceEnv(camera_jitter=True)
+    a, b = (env.reset(seed=3)[0] for env in (fixed, jittered))
+    c = jittered.reset(seed=4)[0]
+    assert not np.allclose(a["viewmat"][0], b["viewmat"][0]) and not np.allclose(b["viewmat"][0], c["viewmat"][0])
+    centre = lambda o: -o["viewmat"][0, :3, :3].T @ o["viewmat"][0, :3, 3]  # noqa: E731
+    assert 0.62 * 0.97 - 1e-6 <= np.linalg.norm(centre(b)) <= 0.62 * 1.03 + 1e-6  # within +-3% of the distance
+    np.testing.assert_allclose(a["viewmat"][1], b["viewmat"][1], atol=1e-6)  # the wrist camera is not jittered
+    np.testing.assert_array_equal(a["state"], b["state"])                # the same layout and gripper
 
 
 @pytest.mark.parametrize("shift", sim.SHIFTS)
@@ -155,19 +168,88 @@ def test_expert_solves_every_shift(shift):
 
 
 def test_shifts_change_what_they_claim():
-    base = sim.PickPlaceEnv().reset(seed=5)[0]
+    env = sim.PickPlaceEnv()
+    base = env.reset(seed=5)[0]
     for shift in ("camera", "light", "background", "noise"):
-        obs = sim.PickPlaceEnv(shift, level=3).reset(seed=5)[0]
+        obs = env.reset(seed=5, options={"shift": shift, "level": 3})[0]
         assert np.abs(obs["rgb"][0].astype(int) - base["rgb"][0]).mean() > 2, shift
-    cam = sim.PickPlaceEnv("camera").reset(seed=5)[0]
+    cam = env.reset(seed=5, options={"shift": "camera"})[0]
     assert not np.allclose(cam["viewmat"][0], base["viewmat"][0])
     np.testing.assert_allclose(cam["viewmat"][1], base["viewmat"][1], atol=1e-6)  # the wrist camera stays
-    noisy = sim.PickPlaceEnv("noise").reset(seed=5)[0]
+    noisy = env.reset(seed=5, options={"shift": "noise"})[0]
     np.testing.assert_array_equal(noisy["rgb"][1], base["rgb"][1])      # only the agentview is corrupted
-    assert sim.PickPlaceEnv("language", level=5).reset(seed=5)[0]["instruction"] != base["instruction"]
-    robot = sim.PickPlaceEnv("robot", level=5).reset(seed=5)[0]
+    robot = env.reset(seed=5, options={"shift": "robot", "level": 5})[0]
     assert np.linalg.norm(robot["state"][:3] - sim.GRIPPER_HOME) > sim.GRIPPER_JITTER * np.sqrt(3)
-    assert len(sim.PickPlaceEnv("layout", level=5).distractors) == 3
+
+
+def test_levels_grow_stronger():
+    """Averaged over seeds, a level-5 shift moves the agentview and its image more than a level-1 shift."""
+    env, seeds = sim.PickPlaceEnv(), range(2_000_000, 2_000_012)
+    base = {s: env.reset(seed=s)[0] for s in seeds}
+    for shift in ("camera", "light", "background", "noise"):
+        change = [np.mean([np.abs(env.reset(seed=s, options={"shift": shift, "level": lv})[0]["rgb"][0].astype(int)
+                                  - base[s]["rgb"][0]).mean() for s in seeds]) for lv in (1, 5)]
+        assert change[1] > 1.5 * change[0], (shift, change)
+    on_table = lambda: sum(env.data.xpos[b, 2] > 0 for b in env.confounders)  # noqa: E731
+    for lv in range(1, 6):
+        counts = []
+        for s in seeds:
+            env.reset(seed=s, options={"shift": "layout", "level": lv})
+            counts.append(on_table())
+        assert set(counts) <= {0, lv} and (lv < 4 or set(counts) == {lv})  # lures, displaced, both from level 4
+
+
+def test_task_stays_in_view_and_reachable_under_every_shift():
+    env = sim.PickPlaceEnv()
+    for shift in ("camera", "layout"):
+        for s in range(2_000_000, 2_000_010):
+            env.reset(seed=s, options={"shift": shift, "level": 5})
+            assert env._task_visible()
+            for name in sim.TASK:
+                assert np.all(np.abs(env.data.xpos[env.model.body(name).id, :2]) < 0.28)
+
+
+def test_instructions_fit_the_tokenizer_and_level_5_renames():
+    limit, train_words = model.ModelConfig().max_text_len, set(model.Tokenizer.words(sim.TRAIN_TEMPLATE))
+    for level, templates in sim.LANGUAGE_TEMPLATES.items():
+        for t in templates:
+            for obj in [sim.TASK[0], *sim.DESCRIPTIONS[sim.TASK[0]]]:
+                for plate in [sim.TASK[1], *sim.DESCRIPTIONS[sim.TASK[1]]]:
+                    words = model.Tokenizer.words(t.format(obj=obj, plate=plate))
+                    assert len(words) <= limit, (level, t)
+    for names in sim.DESCRIPTIONS.values():
+        assert all(set(model.Tokenizer.words(n)) - train_words for n in names)  # every name has a new word
+    env = sim.PickPlaceEnv("language", level=5)
+    said = {env.reset(seed=s)[1]["instruction"] for s in range(12)}
+    assert len(said) > 3 and not any("red cube" in x for x in said)
+
+
+def test_task_and_outcome_are_read_from_where_objects_ended():
+    env = sim.PickPlaceEnv()
+    _, info = env.reset(seed=2)
+    assert info["task"] == ("red cube", "pink plate") and env.outcome() == "timeout"
+    body = {n: env.model.body(n).id for n in [*sim.OBJECTS, *sim.PLATES]}
+
+    def put(obj, plate):
+        env.reset(seed=2)
+        x, y = env.data.xpos[body[plate], :2]
+        env._set_free(body[obj], (x, y), 0.0, z=2 * sim.PLATE_HALF_H + sim.OBJ_HALF + 0.002)
+        env.data.qpos[:3] = [0.2, -0.25, 0.3]                           # the gripper out of the way
+        env.data.ctrl[:3] = env.data.qpos[:3]
+        for _ in range(10):
+            env.step(np.array([0, 0, 0, -1.0]))
+        return env.outcome()
+
+    assert put("red cube", "pink plate") == "success"
+    assert put("red cube", "green plate") == "wrong_plate"
+    assert put("blue cylinder", "pink plate") == "wrong_object"
+    env.reset(seed=2)
+    env.lifted = True                                                   # lifted once, now back on the table
+    assert env.outcome() == "dropped"
+    obs, info = env.reset(seed=2)
+    for _ in range(sim.MAX_STEPS):
+        _, _, terminated, truncated, info = env.step(np.zeros(4))
+    assert truncated and not terminated and info["outcome"] == "timeout"
 
 
 def test_sim_bad_input():
@@ -180,16 +262,18 @@ def test_sim_bad_input():
         sim.PickPlaceEnv("fog")
     with pytest.raises(ValueError, match="level"):
         sim.PickPlaceEnv("camera", level=9)
+    with pytest.raises(ValueError, match="level"):
+        env.reset(seed=0, options={"level": 0})
 
 
 def test_physics_stable_under_random_actions():
     env = sim.PickPlaceEnv("layout", level=5)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
+    free = [env.model.body(n).id for n in sim.OBJECTS] + env.confounders
     for _ in range(150):
         env.step(np.r_[rng.uniform(-0.05, 0.05, 3), rng.uniform(-1, 1)])
         assert np.all(np.isfinite(env.data.qpos))
-        free = [env.model.body(n).id for n in sim.OBJECTS] + env.distractors
         assert np.all(env.data.xpos[free, 2] > 0.0)                       # nothing sinks through the table
 
 
@@ -1351,12 +1435,31 @@ def test_run_label_names_what_a_run_changed_of_the_recipe():
 
 def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
     _, out = tiny_run
-    rc = evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--shift", "all", "--episodes", "1",
+    rc = evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--shift", "all", "--episodes", "2",
                         "--videos", "1", "--out", str(tmp_path)])
     report = json.load(open(tmp_path / "report.json"))
-    assert rc == 0 and set(report["rates"]) == {*sim.SHIFTS, "overall"}
-    assert len(report["episodes"]) == len(sim.SHIFTS) and report["rates"]["overall"]["episodes"] == 7  # shifts only
+    assert rc == 0 and set(report["rates"]) == {*sim.SHIFTS, "overall"} and report["levels"] == [1, 2, 3, 4, 5]
+    eps = report["episodes"]
+    assert len(eps) == 2 * len(sim.SHIFTS) and report["rates"]["overall"]["episodes"] == 14  # shifts only
+    assert [e["level"] for e in eps if e["shift"] == "camera"] == [1, 2]   # episode i at level 1 + i % 5
+    assert all(e["task"] == list(sim.TASK) and e["outcome"] in sim.OUTCOMES for e in eps)
     assert all(os.path.getsize(tmp_path / f"{s}_{evaluate.EVAL_SEED}.mp4") > 0 for s in sim.SHIFTS)
+
+
+def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run, tmp_path):
+    """The same per-episode seeds, levels, flow noise and success predicate, whether stepped together or not."""
+    _, out = tiny_run
+    policy = model.Policy.from_checkpoint(model.load_checkpoint(os.path.join(out, "ckpt.pt"))).deploy()
+    runs = [evaluate.evaluate(policy, ["camera"], 3, evaluate.VAL_SEED, evaluate.LEVELS, 2, str(tmp_path / str(b)),
+                              videos=0, batch=b, progress=False)["episodes"] for b in (1, 3)]
+    assert runs[0] == runs[1] and [e["seed"] for e in runs[0]] == [evaluate.VAL_SEED + i for i in range(3)]
+
+
+def test_the_expert_solves_every_level_of_the_layout_shift(tmp_path):
+    report = evaluate.evaluate(None, ["layout"], 5, evaluate.VAL_SEED, evaluate.LEVELS, 1, str(tmp_path), videos=0,
+                               progress=False)
+    assert report["rates"]["layout"]["levels"] == {str(lv): 1.0 for lv in evaluate.LEVELS}
+    assert report["rates"]["layout"]["outcomes"]["success"] == 5
 
 
 def test_resume_continues_exactly(tiny_run, tmp_path):
@@ -1493,7 +1596,8 @@ def test_compare_pools_seeds_and_differences(tmp_path):
         rates = {sh: {"success": wins[sh] / 10} for sh in ("standard", "camera")}
         rates["overall"] = {"success": wins["camera"] / 10}
         path = tmp_path / f"{run}_{wins['standard']}.json"
-        path.write_text(json.dumps({"run": run, "episodes": eps, "rates": rates}))
+        path.write_text(json.dumps({"run": run, "episodes": eps, "rates": rates, "levels": [1, 2, 3, 4, 5],
+                                    "exec_steps": 2}))
         return str(path)
     paths = [report("pi05", {"standard": 8, "camera": 2}), report("pi05", {"standard": 6, "camera": 4}),
              report("full", {"standard": 9, "camera": 7})]

@@ -39,6 +39,7 @@ class TrainConfig:
     episodes: int = 200          # expert demos (seeds data_seed ..)
     data_seed: int = 0           # first demo seed; evaluation uses 1,000,000+ (test) and 2,000,000+ (validation)
     data_dir: str = "data/demos"  # demo cache (git-ignored)
+    camera_jitter: bool = True   # agentview jittered in the demos (sim.CAMERA_JITTER); off: LIBERO's fixed camera
     steps: int = 6000            # optimiser steps
     batch_size: int = 32         # samples per optimiser step
     lr: float = 1e-3             # AdamW peak learning rate, linear warmup then cosine decay to a tenth
@@ -219,7 +220,8 @@ def clip_gradients(policy, max_norm):
 
 def bench_setup(cfg, variants):
     """Up to 40 cached demos and, per variant, a fresh policy with its optimiser (for --bench and --profile)."""
-    files = sim.collect(min(cfg.episodes, 40), seed=cfg.data_seed, out_dir=cfg.data_dir, verbose=False)
+    files = sim.collect(min(cfg.episodes, 40), seed=cfg.data_seed, out_dir=cfg.data_dir,
+                        camera_jitter=cfg.camera_jitter, verbose=False)
     vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
     cfgs = {v: model.ModelConfig(variant=v, vocab=vocab) for v in variants}
     demos = Demos(files, cfgs[variants[0]].chunk, cfgs[variants[0]].horizons, cfgs[variants[0]].field_size)
@@ -339,12 +341,14 @@ def train(cfg, weights, model_fields=None, resume=False):
                          f"least render_batch {cfg.render_batch} samples")
     torch.manual_seed(cfg.seed + 100_003 * rank)                         # ranks draw different flow noise
     rng = np.random.default_rng(cfg.seed if world == 1 else [cfg.seed, rank])  # and different batches
+    collect = lambda: sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=cfg.data_dir,  # noqa: E731
+                                  camera_jitter=cfg.camera_jitter, verbose=rank == 0)
     if rank == 0:                                                        # one writer for the demo cache
-        files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=cfg.data_dir)
+        files = collect()
     if world > 1:
         dist.barrier()
     if rank > 0:
-        files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=cfg.data_dir, verbose=False)
+        files = collect()
     if prior is not None:
         mcfg = model.ModelConfig(**prior["model_config"])
     else:
