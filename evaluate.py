@@ -30,7 +30,8 @@ import sim
 EVAL_SEED = 1_000_000  # test seeds, for final tables; every recipe and calibration choice uses VAL_SEED
 VAL_SEED = 2_000_000
 LEVELS = (1, 2, 3, 4, 5)
-EXEC_STEPS = 2  # actions run per chunk; chosen on validation seeds 2,000,000+ (1: 97%, 2: 93%, 4: 87%, 8: 50% of 30)
+EXEC_STEPS = 2  # actions run per chunk: standard success on validation seeds with benchmark v1 was 29, 28, 26 and
+# 15 of 30 for 1, 2, 4, 8; 2 is within noise of 1 at half the inference
 
 
 def wilson(successes, n, z=1.96):
@@ -64,6 +65,7 @@ class Episode:
         self.obs, _, terminated, truncated, self.info = self.env.step(action)
         if self.frames is not None:
             self.frames.append(np.concatenate(list(self.obs["rgb"]), 1))
+        self.steps, self.final_state = self.env.steps, self.obs["state"]  # the env may run another episode next
         return terminated or truncated
 
 
@@ -122,11 +124,13 @@ def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos
                                 f"successes", end="", flush=True)) if progress else None
         for ep in run_condition(envs, policy, shift, episodes, seed, lv, exec_steps, videos, show):
             records.append({"seed": ep.seed, "shift": shift, "level": ep.level, "task": list(ep.task),
-                            "success": bool(ep.info["success"]), "outcome": ep.info["outcome"], "steps": ep.env.steps})
+                            "success": bool(ep.info["success"]), "outcome": ep.info["outcome"], "steps": ep.steps})
             if ep.frames:
                 write_video(os.path.join(out_dir, f"{shift}_{ep.seed}.mp4"), ep.frames, ep.info["success"])
         if progress:
             print()
+    for env in envs:
+        env.renderer.close()
     report = {**(meta or {}), "episodes": records, "rates": rates(records, shifts), "levels": list(levels),
               "exec_steps": exec_steps}
     tmp = os.path.join(out_dir, "report.json.tmp")
@@ -169,6 +173,9 @@ def compare(paths, chart=None):
     episodes, and the difference last minus first label. Writes a bar chart PNG (OpenCV) when `chart` is given.
     Returns the table as markdown."""
     reports = [json.load(open(p)) for p in paths]
+    old = [p for p, r in zip(paths, reports) if "levels" not in r]
+    if old:
+        raise ValueError(f"{old[0]} is a report of the first benchmark (one level); re-evaluate its checkpoint")
     protocol = {(tuple(r["levels"]), r["exec_steps"]) for r in reports}
     if len(protocol) > 1:
         raise ValueError(f"reports of different protocols (levels, exec_steps) {sorted(protocol)} cannot be pooled")
@@ -353,7 +360,11 @@ def main(argv=None):
             print(f"error: no report at {', '.join(missing)}; write one with: python evaluate.py --shift all",
                   file=sys.stderr)
             return 2
-        print(compare(args.compare, args.chart))
+        try:
+            print(compare(args.compare, args.chart))
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         return 0
     if args.shift != "all" and args.shift not in sim.SHIFTS:
         p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
@@ -366,6 +377,8 @@ def main(argv=None):
     levels = LEVELS if args.level is None else (args.level,)
     shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
     tag = f"eval_{args.shift}" + (f"_l{args.level}" if args.level else "")
+    if args.expert and (args.visualize or args.latency):
+        p.error("--expert evaluates the scripted expert; --visualize and --latency need a checkpoint")
     if args.expert:
         out = args.out or os.path.join("runs", "expert", tag)
         report = evaluate(None, shifts, args.episodes, args.seed, levels, 1, out, args.videos, args.batch,

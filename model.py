@@ -63,7 +63,7 @@ class ModelConfig:
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; valid variants: {', '.join(VARIANTS)}")
-        self.vocab, self.horizons = tuple(self.vocab), tuple(self.horizons)  # lists after a JSON round trip
+        self.vocab, self.horizons, self.time_beta = tuple(self.vocab), tuple(self.horizons), tuple(self.time_beta)
         grid = max(1, math.isqrt(self.n_state_tokens))
         up = self.field_size // grid
         for ok, rule in ((grid * grid == self.n_state_tokens, "n_state_tokens must be a perfect square"),
@@ -74,6 +74,15 @@ class ModelConfig:
                          (self.vocab[:2] == (PAD, UNK), "vocab must start with (pad, unk)")):
             if not ok:
                 raise ValueError(rule)
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if type(value) in (int, float) and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{f.name} must be a finite number > 0, got {value}")
+        if not (self.depth_min < self.depth_max and self.time_eps < 1 and self.min_period < self.max_period):
+            raise ValueError("need depth_min < depth_max, time_eps < 1 and min_period < max_period")
+        if len(self.time_beta) != 2 or min(self.time_beta) <= 0 or min(self.horizons) < 1:
+            raise ValueError(f"time_beta must be two numbers > 0 and horizons >= 1, got {self.time_beta}, "
+                             f"{self.horizons}")
 
     @property
     def has_world_tokens(self):
@@ -504,6 +513,8 @@ class Policy(nn.Module):
         """The policy a checkpoint dict (load_checkpoint) describes, its vocabulary and normalisation included;
         weights "ema" (for evaluation) or "model" (the raw training weights)."""
         try:
+            if set(ckpt["model_config"]) != {f.name for f in dataclasses.fields(ModelConfig)}:
+                raise ValueError("its model settings differ from ModelConfig's fields (other code)")
             policy = cls(ModelConfig(**ckpt["model_config"]))
             policy.load_state_dict(ckpt[weights])
         except (KeyError, TypeError, ValueError, RuntimeError) as e:

@@ -57,8 +57,8 @@ CAMERA_JITTER = dict(azimuth=3.0, elevation=2.0, distance=0.03)
 # Nominal strength of each shift per level L; a draw is U(0.8, 1.2) x nominal with a random sign.
 CAMERA_SHIFT = dict(azimuth=10.0, elevation=3.0, farther=0.1, nearer=0.04, pan=0.02, fovy=2.0)  # deg, deg, x, x, m, deg
 LIGHT_SHIFT = dict(azimuth=15.0, elevation=5.0, diffuse=0.12, ambient=0.15, tint=0.08)  # deg, deg, x, x, x
-NOISE_SHIFT = dict(blur=0.5, motion=2, zoom=0.03, fog=0.12, pixel=6.0)  # px sigma, px, zoom, share, std (0-255)
-LAYOUT_SHIFT = 0.02  # m beyond the training region per level
+NOISE_SHIFT = dict(blur=0.5, motion=1.0, zoom=0.03, fog=0.12, pixel=6.0)  # sigma px, half-length px, zoom, share, std
+LAYOUT_SHIFT = 0.012  # m beyond the training region per level
 
 TRAIN_TEMPLATE = "put the {obj} on the {plate}"
 LANGUAGE_TEMPLATES = {  # level: templates (one drawn per episode); level 5 also renames the object and plate
@@ -258,7 +258,7 @@ class PickPlaceEnv:
                   noise (std 6L of 255)
       layout      (layout: confounding objects, displaced targets) the arrangement and carry direction kept;
                   L confounders as lures in the object region, or the object (and half the time its plate)
-                  moved 0.02L m beyond its training region (left, right, front or into the gap); both from L4
+                  moved 0.012L m beyond its training region (left, right, front or into the gap); both from L4
     """
 
     def __init__(self, shift="standard", level=3, image_size=64, camera_jitter=False):
@@ -324,7 +324,7 @@ class PickPlaceEnv:
         if self.shift == "camera":
             s, pan = CAMERA_SHIFT, srng.uniform(0, 2 * np.pi)
             cam["azimuth"] += _draw(srng, s["azimuth"] * lvl)
-            cam["elevation"] = float(np.clip(cam["elevation"] + _draw(srng, s["elevation"] * lvl), 20, 85))
+            cam["elevation"] += _draw(srng, s["elevation"] * lvl)
             far, size = srng.random() < 0.5, abs(_draw(srng, lvl))
             cam["distance"] *= 1 + s["farther"] * size if far else 1 - s["nearer"] * size
             r = abs(_draw(srng, s["pan"] * lvl))
@@ -396,9 +396,9 @@ class PickPlaceEnv:
             mode = "both" if lvl >= 4 else srng.choice(["lures", "displaced"])
             lures, displaced = (lvl if mode != "displaced" else 0), mode != "lures"
 
-        def sample(region, clearance):
+        def sample(region, clearance, gen=rng):
             for _ in range(1000):
-                p = np.array([rng.uniform(*region[0]), rng.uniform(*region[1])])
+                p = np.array([gen.uniform(*region[0]), gen.uniform(*region[1])])
                 if all(np.linalg.norm(p - q) > clearance + c for q, c in placed):
                     placed.append((p, clearance))
                     return p
@@ -409,17 +409,17 @@ class PickPlaceEnv:
             d, (ox, oy), (px, py) = abs(_draw(srng, LAYOUT_SHIFT * lvl)), OBJ_REGION, PLATE_REGION
             band = lambda edge, out: (edge + out * d, edge + out * (d + 0.01))[::out]  # noqa: E731  1 cm wide
             regions[TASK[0]] = {"left": (band(ox[0], -1), oy), "right": (band(ox[1], 1), oy),
-                                "front": (ox, band(oy[0], -1)), "gap": (ox, (oy[1], py[0]))}[srng.choice(
+                                "front": (ox, band(oy[0], -1)), "gap": (ox, band(oy[1], 1))}[srng.choice(
                                     ["left", "right", "front", "gap"])]
             if srng.random() < 0.5:                                      # the plate too, sideways
                 regions[TASK[1]] = (band(px[1], 1) if srng.random() < 0.5 else band(px[0], -1), py)
         for name in (TASK[1], *[p for p in PLATES if p != TASK[1]]):
             self.model.body_pos[self.body[name]] = [*sample(regions[name], PLATE_RADIUS + 0.005), 0.0]
         for name in (TASK[0], *[o for o in OBJECTS if o != TASK[0]]):
-            self._set_free(self.body[name], sample(regions[name], 0.032 if lures else 0.04), rng.uniform(-np.pi, np.pi))
-        for i, b in enumerate(self.confounders):
-            if i < lures:
-                self._set_free(b, sample(OBJ_REGION, 0.032), srng.uniform(-np.pi, np.pi))
+            self._set_free(self.body[name], sample(regions[name], 0.04), rng.uniform(-np.pi, np.pi))
+        for i, b in enumerate(self.confounders):                         # lures draw from the shift's stream,
+            if i < lures:                                                # so the layout stays the seed's
+                self._set_free(b, sample(OBJ_REGION, 0.03, srng), srng.uniform(-np.pi, np.pi))
             else:                                                        # parked, out of every view
                 self._set_free(b, (0.1 * i - 0.2, 0.0), 0.0, z=-0.35)
 
@@ -471,7 +471,7 @@ class PickPlaceEnv:
     def _rests_on(self, body_id, plate, tol=0.04):
         d = self.data
         xy_err = np.linalg.norm(d.xpos[body_id, :2] - d.xpos[self.body[plate], :2])
-        low = d.xpos[body_id, 2] < 2 * PLATE_HALF_H + OBJ_HALF + 0.01    # bottom near the plate top
+        low = d.xpos[body_id, 2] < 2 * PLATE_HALF_H + 0.04                # resting on the plate top, not held above
         return bool(xy_err < tol and low and np.linalg.norm(d.cvel[body_id, 3:]) < 0.05)
 
     def success(self):

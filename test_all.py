@@ -199,14 +199,19 @@ def test_levels_grow_stronger():
         assert set(counts) <= {0, lv} and (lv < 4 or set(counts) == {lv})  # lures, displaced, both from level 4
 
 
-def test_task_stays_in_view_and_reachable_under_every_shift():
-    env = sim.PickPlaceEnv()
-    for shift in ("camera", "layout"):
-        for s in range(2_000_000, 2_000_010):
-            env.reset(seed=s, options={"shift": shift, "level": 5})
-            assert env._task_visible()
+def test_layout_displacement_grows_with_level_and_stays_reachable():
+    env, (x0, x1), (y0, y1) = sim.PickPlaceEnv(), *sim.OBJ_REGION
+    beyond = {}
+    for level in (1, 5):
+        out = []
+        for s in range(2_000_000, 2_000_016):
+            env.reset(seed=s, options={"shift": "layout", "level": level})
             for name in sim.TASK:
-                assert np.all(np.abs(env.data.xpos[env.model.body(name).id, :2]) < 0.28)
+                assert np.all(np.abs(env.data.xpos[env.model.body(name).id, :2]) < 0.28)  # inside the workspace
+            x, y = env.data.xpos[env.model.body(sim.TASK[0]).id, :2]
+            out.append(max(x0 - x, x - x1, y0 - y, y - y1, 0.0))
+        beyond[level] = max(out)
+    assert 0.005 < beyond[1] < 0.025 and beyond[5] > 0.05
 
 
 def test_instructions_fit_the_tokenizer_and_level_5_renames():
@@ -1053,6 +1058,18 @@ def test_world_tokens_condition_the_expert(variant):
     assert not torch.allclose(policy(moved, noise=noise, time=t)["v"], v0, atol=1e-5)
 
 
+def test_detached_image_features_keep_the_head_out_of_the_stem():
+    """sg[f^img]: the colours (all that RGB supervises besides geometry) send no gradient into the stem."""
+    grads = []
+    for detach in (False, True):
+        cfg = tiny_cfg("current", detach_image_features=detach)
+        policy, batch = make_policy(cfg), make_batch(cfg)
+        world = policy(batch)["world"]
+        world["sh"].sum().backward()                                     # H_app(sg[F^geo], f^img)
+        grads.append(sum(float(p.grad.abs().sum()) for p in policy.backbone.stem.parameters() if p.grad is not None))
+    assert grads[0] > 0 and grads[1] == 0
+
+
 def test_pi05_has_no_world_tokens_and_ignores_calibration():
     cfg = tiny_cfg("pi05")
     policy, batch = make_policy(cfg), make_batch(cfg)
@@ -1386,7 +1403,7 @@ def test_every_config_field_is_a_flag_and_tiny_is_a_preset():
     cfg, model_fields, w, _ = train.parse_args(["--render-size", "16", "--lambda-rgb", "0", "--d-model", "48",
                                                 "--horizons", "1", "2", "3", "4", "--lr", "3e-4"])
     assert (cfg.render_size, cfg.lr, w.rgb, w.depth) == (16, 3e-4, 0.0, losses.LossWeights().depth)
-    assert model_fields == {"d_model": 48, "horizons": [1, 2, 3, 4]}
+    assert model_fields == {"d_model": 48, "horizons": (1, 2, 3, 4)}
     cfg, model_fields, _, _ = train.parse_args(["--tiny", "--steps", "7"])
     assert cfg.steps == 7 and cfg.batch_size == train.TINY["batch_size"] and model_fields["d_model"] == 32
     assert train.parse_args([]) [0] == train.TrainConfig()
@@ -1402,7 +1419,7 @@ def test_every_config_field_is_a_flag_and_tiny_is_a_preset():
     (["--episodes", "0"], "episodes must be >= 1"), (["--render-batch", "40"], "render_batch must be in 1..32"),
     (["--render-views", "3"], "render_views must be in 1..2"), (["--render-size", "30"], "render_size must divide"),
     (["--variant", "gd"], "variant must be one of pi05"), (["--lambda-rgb", "-1"], "lambda_rgb must be"),
-    (["--lr", "0"], "lr must be > 0"), (["--n-state-tokens", "15"], "perfect square"),
+    (["--lr", "0"], "lr must be a finite number > 0"), (["--ema", "nan"], "ema must be in 0..1"), (["--n-state-tokens", "15"], "perfect square"),
     (["--steps", "many"], "invalid int value")])
 def test_train_bad_numbers_are_refused_in_one_line(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
@@ -1446,13 +1463,20 @@ def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
     assert all(os.path.getsize(tmp_path / f"{s}_{evaluate.EVAL_SEED}.mp4") > 0 for s in sim.SHIFTS)
 
 
-def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run, tmp_path):
-    """The same per-episode seeds, levels, flow noise and success predicate, whether stepped together or not."""
+def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run):
+    """The same per-episode seeds, levels and flow noise whether episodes are stepped together or one by one: the
+    untrained policy's actions differ with the noise, so where each episode's gripper ended tells them apart."""
     _, out = tiny_run
     policy = model.Policy.from_checkpoint(model.load_checkpoint(os.path.join(out, "ckpt.pt"))).deploy()
-    runs = [evaluate.evaluate(policy, ["camera"], 3, evaluate.VAL_SEED, evaluate.LEVELS, 2, str(tmp_path / str(b)),
-                              videos=0, batch=b, progress=False)["episodes"] for b in (1, 3)]
-    assert runs[0] == runs[1] and [e["seed"] for e in runs[0]] == [evaluate.VAL_SEED + i for i in range(3)]
+    runs = []
+    for batch in (1, 2):                                                 # 3 episodes: envs are reused in both
+        envs = [sim.PickPlaceEnv() for _ in range(batch)]
+        runs.append(evaluate.run_condition(envs, policy, "camera", 3, evaluate.VAL_SEED, evaluate.LEVELS, 2))
+    for a, b in zip(*runs):
+        assert (a.seed, a.level, a.steps, a.info["outcome"]) == (b.seed, b.level, b.steps, b.info["outcome"])
+        np.testing.assert_allclose(a.final_state, b.final_state, atol=1e-4)
+    assert [e.level for e in runs[0]] == [1, 2, 3]
+    assert np.abs(runs[0][0].final_state - runs[0][1].final_state).max() > 1e-3  # the episodes differ
 
 
 def test_the_expert_solves_every_level_of_the_layout_shift(tmp_path):

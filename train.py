@@ -38,7 +38,7 @@ class TrainConfig:
     variant: str = "full"        # model variant, the ablation row: pi05, tokens, current, uncoupled, coupled, full
     episodes: int = 200          # expert demos (seeds data_seed ..)
     data_seed: int = 0           # first demo seed; evaluation uses 1,000,000+ (test) and 2,000,000+ (validation)
-    data_dir: str = "data/demos"  # demo cache (git-ignored)
+    data_dir: str = ""           # demo cache (git-ignored); default data/demos, data/demos_fixed without jitter
     camera_jitter: bool = True   # agentview jittered in the demos (sim.CAMERA_JITTER); off: LIBERO's fixed camera
     steps: int = 6000            # optimiser steps
     batch_size: int = 32         # samples per optimiser step
@@ -69,12 +69,12 @@ class TrainConfig:
                              ("seed", 0, None), ("eval_episodes", 0, None), ("ckpt_every", 1, None),
                              ("log_every", 0, None)):
             value = getattr(self, name)
-            if value < lo or (hi is not None and value > hi):
+            if not math.isfinite(value) or value < lo or (hi is not None and value > hi):
                 want = f">= {lo}" if hi is None else f"in {lo}..{hi}"
                 raise ValueError(f"{name} must be {want}, got {value}")
         for name in ("lr", "grad_clip"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+            if not 0 < getattr(self, name) < math.inf:
+                raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
 
 
 TINY = {"episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2, "render_horizons": 2,
@@ -83,8 +83,15 @@ TINY = {"episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch":
 NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every")
 
 
+def demo_dir(cfg):
+    """The demo cache of this run: one folder per camera setting, so runs that differ in it never share demos."""
+    return cfg.data_dir or ("data/demos" if cfg.camera_jitter else "data/demos_fixed")
+
+
 def check_together(cfg, mcfg):
-    """What TrainConfig cannot check alone: the rendered views, horizons and size must exist in the model."""
+    """What TrainConfig cannot check alone: the views, rendered horizons and size must exist in model and scene."""
+    if mcfg.n_views != len(sim.VIEWS):
+        raise ValueError(f"n_views must be {len(sim.VIEWS)} (the scene's views {', '.join(sim.VIEWS)}), got {mcfg.n_views}")
     if cfg.render_views > mcfg.n_views:
         raise ValueError(f"render_views must be in 1..{mcfg.n_views} (the views), got {cfg.render_views}")
     if cfg.render_horizons > mcfg.n_pred_tokens:
@@ -220,7 +227,7 @@ def clip_gradients(policy, max_norm):
 
 def bench_setup(cfg, variants):
     """Up to 40 cached demos and, per variant, a fresh policy with its optimiser (for --bench and --profile)."""
-    files = sim.collect(min(cfg.episodes, 40), seed=cfg.data_seed, out_dir=cfg.data_dir,
+    files = sim.collect(min(cfg.episodes, 40), seed=cfg.data_seed, out_dir=demo_dir(cfg),
                         camera_jitter=cfg.camera_jitter, verbose=False)
     vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
     cfgs = {v: model.ModelConfig(variant=v, vocab=vocab) for v in variants}
@@ -333,6 +340,9 @@ def train(cfg, weights, model_fields=None, resume=False):
     ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
     prior = model.load_checkpoint(ckpt_path) if resume else None
     if prior is not None:
+        if set(prior["train_config"]) != {f.name for f in fields(TrainConfig)}:
+            raise ValueError(f"{ckpt_path} was trained by other code (its training settings differ from "
+                             f"TrainConfig's fields); retrain without --resume")
         cfg = replace(TrainConfig(**prior["train_config"]), steps=cfg.steps, device=cfg.device)
         weights = losses.LossWeights(**prior["loss_weights"])
     rank, world, device = distributed(torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")))
@@ -341,7 +351,7 @@ def train(cfg, weights, model_fields=None, resume=False):
                          f"least render_batch {cfg.render_batch} samples")
     torch.manual_seed(cfg.seed + 100_003 * rank)                         # ranks draw different flow noise
     rng = np.random.default_rng(cfg.seed if world == 1 else [cfg.seed, rank])  # and different batches
-    collect = lambda: sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=cfg.data_dir,  # noqa: E731
+    collect = lambda: sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=demo_dir(cfg),  # noqa: E731
                                   camera_jitter=cfg.camera_jitter, verbose=rank == 0)
     if rank == 0:                                                        # one writer for the demo cache
         files = collect()
@@ -462,6 +472,7 @@ def parse_args(argv=None):
     p.add_argument("--bench", action="store_true", help="parameters and ms per training step of every variant")
     p.add_argument("--profile", action="store_true", help="where one training step of --variant spends its time")
     args = vars(p.parse_args(argv))
+    args = {k: tuple(v) if isinstance(v, list) else v for k, v in args.items()}  # tuple fields (nargs="+")
     given = {**(TINY if args["tiny"] else {}), **args}
     try:
         cfg = TrainConfig(**{f.name: given[f.name] for f in fields(TrainConfig) if f.name in given})
