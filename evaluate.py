@@ -61,11 +61,12 @@ class Episode:
         self.noise = torch.Generator().manual_seed(seed)
         self.frames = [] if record else None
 
-    def step(self, action):
-        self.obs, _, terminated, truncated, self.info = self.env.step(action)
+    def step(self, action, observe):
+        obs, _, terminated, truncated, self.info = self.env.step(action, observe or self.frames is not None)
+        self.obs = obs if obs is not None else self.obs
         if self.frames is not None:
-            self.frames.append(np.concatenate(list(self.obs["rgb"]), 1))
-        self.steps, self.final_state = self.env.steps, self.obs["state"]  # the env may run another episode next
+            self.frames.append(np.concatenate(list(obs["rgb"]), 1))
+        self.steps, self.final_state = self.env.steps, self.env.state()  # the env may run another episode next
         return terminated or truncated
 
 
@@ -86,8 +87,8 @@ def run_condition(envs, policy, shift, episodes, seed, levels, exec_steps, video
             noise = torch.stack([torch.randn(cfg.chunk, cfg.action_dim, generator=ep.noise) for ep in live])
             chunks = policy.sample_actions(obs_to_batch([ep.obs for ep in live], device), noise.to(device))
             chunks = chunks.cpu().numpy()[:, :exec_steps]                # (B, exec_steps, 4)
-        for ep, chunk in zip(list(live), chunks):
-            if any(ep.step(action) for action in chunk):
+        for ep, chunk in zip(list(live), chunks):                        # only the chunk's last obs is read
+            if any(ep.step(a, observe=policy is not None and j == len(chunk) - 1) for j, a in enumerate(chunk)):
                 live.remove(ep)
                 done.append(ep)
                 if progress:

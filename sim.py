@@ -55,10 +55,11 @@ AGENTVIEW = dict(azimuth=-90.0, elevation=50.0, distance=0.62, lookat=(0.0, 0.0,
 # distribution. collect(camera_jitter=False) gives LIBERO's fixed camera.
 CAMERA_JITTER = dict(azimuth=3.0, elevation=2.0, distance=0.03)
 # Nominal strength of each shift per level L; a draw is U(0.8, 1.2) x nominal with a random sign.
-CAMERA_SHIFT = dict(azimuth=10.0, elevation=3.0, farther=0.1, nearer=0.04, pan=0.02, fovy=2.0)  # deg, deg, x, x, m, deg
+CAMERA_SHIFT = dict(azimuth=15.0, elevation=4.0, farther=0.15, nearer=0.05, pan=0.03, fovy=3.0)  # deg deg x x m deg
 LIGHT_SHIFT = dict(azimuth=15.0, elevation=5.0, diffuse=0.12, ambient=0.15, tint=0.08)  # deg, deg, x, x, x
-NOISE_SHIFT = dict(blur=0.5, motion=1.0, zoom=0.03, fog=0.12, pixel=6.0)  # sigma px, half-length px, zoom, share, std
+NOISE_SHIFT = dict(blur=1.0, motion=2.0, zoom=0.06, fog=0.18, pixel=12.0)  # sigma px, half-length px, zoom, share, std
 LAYOUT_SHIFT = 0.012  # m beyond the training region per level
+ROBOT_SHIFT = 0.03  # m: the gripper starts 0.03 (1 + L) m from home, in a random direction
 
 TRAIN_TEMPLATE = "put the {obj} on the {plate}"
 LANGUAGE_TEMPLATES = {  # level: templates (one drawn per episode); level 5 also renames the object and plate
@@ -110,7 +111,7 @@ XML = """<mujoco model="pickplace">
     <position joint="fr" kp="600" kv="10" forcerange="-12 12"/>
   </actuator>
 </mujoco>"""
-CHECKERS = {3: (0.8, 2), 4: (0.6, 4), 5: (0.4, 6)}  # background level: (dark square brightness, texrepeat)
+CHECKERS = {4: (0.8, 2), 5: (0.6, 4)}  # background level: (dark square brightness, texrepeat)
 
 
 def _scene_xml():
@@ -243,22 +244,26 @@ class PickPlaceEnv:
     (CAMERA_SHIFT etc.); a reset whose task object or plate would leave the agentview (3-pixel margin) is drawn
     again. Each is named with its LIBERO-Plus counterpart:
       camera      (camera viewpoints: the agentview orbits, up to +-75 deg, 1.15-2x distance, +-10 deg pan/tilt,
-                  wrist fixed) agentview azimuth +-10L deg, elevation +-3L deg, distance x(1 + 0.1L) or
-                  x(1 - 0.04L), look-at offset 0.02L m (pan), fovy +-2L deg; the wrist camera never moves
-      robot       (robot initial states) initial gripper offset of 0.03 + 0.02L m from home (training +-0.03 m)
+                  wrist fixed) agentview azimuth +-15L deg, elevation +-4L deg, distance x(1 + 0.15L) or
+                  x(1 - 0.05L), look-at offset 0.03L m (pan), fovy +-3L deg; the wrist camera never moves
+      robot       (robot initial states) the gripper starts 0.03 (1 + L) m from home in a random direction, no
+                  random factor (training: within +-0.03 m per axis, up to 0.052 m)
       language    (language variations: rewrites, added context, synonyms) three templates per level: 1
                   paraphrase, 2 polite, 3 question, 4 irrelevant context, 5 descriptive names of object and plate
                   ("crimson block", "rose dish"); with one task it tests robustness to rephrasing only
       light       (light conditions) key light turned 15L deg about z and 5L deg in elevation, diffuse
                   x(1 +- 0.12L), ambient x(1 +- 0.15L), colour tint 0.08L; from level 4 a second light
-      background  (background textures) 1: the table tinted; 2: random table and floor colours, none close to an
-                  object or plate colour; 3-5: checker textures of rising contrast and falling square size
-      noise       (sensor noise, agentview only) one corruption per episode: Gaussian blur (sigma 0.5L px),
-                  motion blur (2L + 1 px), zoom blur (x(1 + 0.03L)), fog (0.12L toward grey with depth) or pixel
-                  noise (std 6L of 255)
+      background  (background textures) 1: the table tinted +-20%; 2: table and floor tinted +-40%; 3: random
+                  table and floor colours, none close to an object or plate colour; 4: a checker of 0.2 m squares
+                  (dark squares at 80%); 5: 0.1 m squares at 60%
+      noise       (sensor noise, agentview only) one corruption per episode: Gaussian blur (sigma L px), motion
+                  blur (4L + 1 px), zoom blur (x(1 + 0.06L)), fog (0.18L toward grey with depth) or pixel noise
+                  (std 12L of 255)
       layout      (layout: confounding objects, displaced targets) the arrangement and carry direction kept;
                   L confounders as lures in the object region, or the object (and half the time its plate)
                   moved 0.012L m beyond its training region (left, right, front or into the gap); both from L4
+    Calibrated on validation seeds against a default pi05 (results/README.md). A draw that would take the task
+    out of view is drawn again, which trims the strongest camera and layout draws.
     """
 
     def __init__(self, shift="standard", level=3, image_size=64, camera_jitter=False):
@@ -342,7 +347,7 @@ class PickPlaceEnv:
         home = GRIPPER_HOME + rng.uniform(-GRIPPER_JITTER, GRIPPER_JITTER, 3)
         if self.shift == "robot":
             direction = srng.normal(size=3)
-            home = GRIPPER_HOME + (0.03 + 0.02 * lvl) * direction / np.linalg.norm(direction)
+            home = GRIPPER_HOME + ROBOT_SHIFT * (1 + lvl) * direction / np.linalg.norm(direction)
         d.qpos[:3] = np.clip(home, [-0.3, -0.3, 0.06], [0.3, 0.3, 0.35])
         d.qpos[3:5] = OPEN_Q
         d.ctrl[:3], d.ctrl[3:5] = d.qpos[:3], OPEN_Q
@@ -369,8 +374,9 @@ class PickPlaceEnv:
 
     def _background(self, srng, lvl):
         m, table, floor = self.model, self.geom["table"], self.geom["floor"]
-        if lvl == 1:                                                     # the default table, tinted
-            m.geom_rgba[table, :3] = np.clip(m.geom_rgba[table, :3] * srng.uniform(0.85, 1.15, 3), 0, 1)
+        if lvl <= 2:                                                     # the default table, tinted
+            for g in (table, floor)[:lvl]:
+                m.geom_rgba[g, :3] = np.clip(m.geom_rgba[g, :3] * srng.uniform(1 - 0.2 * lvl, 1 + 0.2 * lvl, 3), 0, 1)
             return
         dark = CHECKERS[lvl][0] if lvl in CHECKERS else 1.0              # the checker's darker squares
         scene = [np.array(c.split()[:3], float) for c in [*(o[2] for o in OBJECTS.values()), *PLATES.values()]]
@@ -438,7 +444,9 @@ class PickPlaceEnv:
         return bool((cam[:, 2] > 0).all() and (uv >= margin).all() and (uv <= self.size - margin).all())
 
     # ---------------------------------------------------------------- step
-    def step(self, action):
+    def step(self, action, observe=True):
+        """One control step. observe=False skips rendering (obs None): an env step's cost is mostly the render,
+        and a policy that executes several actions of a chunk reads only the last observation."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (4,):
             raise ValueError(f"action must have shape (4,) = (dx, dy, dz, grip), got {action.shape}")
@@ -455,7 +463,7 @@ class PickPlaceEnv:
         success = self.success()
         truncated = self.steps >= MAX_STEPS and not success
         info = {"success": success, **({"outcome": self.outcome()} if success or truncated else {})}
-        return self._obs(), float(success), success, truncated, info
+        return (self._obs() if observe else None), float(success), success, truncated, info
 
     def state(self):
         return np.array([*self.data.qpos[:3], self.data.qpos[3] + self.data.qpos[4]], dtype=np.float32)
