@@ -321,23 +321,7 @@ class PickPlaceEnv:
         for k, v in self.defaults.items():
             getattr(m, k)[:] = v
         m.geom_matid[self.geom["table"]] = self.mat["plain"]
-        cam = dict(AGENTVIEW)
-        if self.camera_jitter:                                           # training only, see CAMERA_JITTER
-            j = {k: jitter_rng.uniform(-v, v) for k, v in CAMERA_JITTER.items()}
-            cam.update(azimuth=cam["azimuth"] + j["azimuth"], elevation=cam["elevation"] + j["elevation"],
-                       distance=cam["distance"] * (1 + j["distance"]))
-        if self.shift == "camera":
-            s, pan = CAMERA_SHIFT, srng.uniform(0, 2 * np.pi)
-            cam["azimuth"] += _draw(srng, s["azimuth"] * lvl)
-            cam["elevation"] += _draw(srng, s["elevation"] * lvl)
-            far, size = srng.random() < 0.5, abs(_draw(srng, lvl))
-            cam["distance"] *= 1 + s["farther"] * size if far else 1 - s["nearer"] * size
-            r = abs(_draw(srng, s["pan"] * lvl))
-            cam["lookat"] = (r * np.cos(pan), r * np.sin(pan), 0.0)
-            cam["fovy"] += _draw(srng, s["fovy"] * lvl)
-        m.cam_pos[self.cam_ids[0]], m.cam_quat[self.cam_ids[0]] = look_at(
-            cam["azimuth"], cam["elevation"], cam["distance"], cam["lookat"])
-        m.cam_fovy[self.cam_ids[0]] = cam["fovy"]
+        self._agentview(jitter_rng, srng, lvl)
         if self.shift == "light":
             self._light(srng, lvl)
         if self.shift == "background":
@@ -358,6 +342,26 @@ class PickPlaceEnv:
             names = {k: srng.choice(v) for k, v in DESCRIPTIONS.items()} if lvl == 5 else {}
         obj, plate = TASK
         self.instruction = template.format(obj=names.get(obj, obj), plate=names.get(plate, plate))
+
+    def _agentview(self, jitter_rng, srng, lvl):
+        """Pose and fov of the agentview: nominal, jittered in training, moved by the camera shift."""
+        m, cam = self.model, dict(AGENTVIEW)
+        if self.camera_jitter:                                           # training only, see CAMERA_JITTER
+            j = {k: jitter_rng.uniform(-v, v) for k, v in CAMERA_JITTER.items()}
+            cam.update(azimuth=cam["azimuth"] + j["azimuth"], elevation=cam["elevation"] + j["elevation"],
+                       distance=cam["distance"] * (1 + j["distance"]))
+        if self.shift == "camera":
+            s, pan = CAMERA_SHIFT, srng.uniform(0, 2 * np.pi)
+            cam["azimuth"] += _draw(srng, s["azimuth"] * lvl)
+            cam["elevation"] += _draw(srng, s["elevation"] * lvl)
+            far, size = srng.random() < 0.5, abs(_draw(srng, lvl))
+            cam["distance"] *= 1 + s["farther"] * size if far else 1 - s["nearer"] * size
+            r = abs(_draw(srng, s["pan"] * lvl))
+            cam["lookat"] = (r * np.cos(pan), r * np.sin(pan), 0.0)
+            cam["fovy"] += _draw(srng, s["fovy"] * lvl)
+        m.cam_pos[self.cam_ids[0]], m.cam_quat[self.cam_ids[0]] = look_at(
+            cam["azimuth"], cam["elevation"], cam["distance"], cam["lookat"])
+        m.cam_fovy[self.cam_ids[0]] = cam["fovy"]
 
     def _light(self, srng, lvl):
         m, s = self.model, LIGHT_SHIFT

@@ -1588,8 +1588,9 @@ def test_a_checkpoint_that_would_run_code_is_refused(tiny_run, tmp_path, capsys)
     assert evaluate.main(["--ckpt", str(tmp_path / "crafted.pt")]) == 2
     err = capsys.readouterr().err
     assert not marker.exists() and "refused" in err and len(err.strip().splitlines()) == 1
-    torch.load(tmp_path / "crafted.pt", weights_only=False)               # the payload is real: it does run
-    assert marker.exists()
+    make, args = _Payload(str(marker)).__reduce__()                       # what unpickling it would call
+    make(*args).close()
+    assert marker.exists()                                                # the payload is real
 
 
 def test_augmentation_moves_the_principal_point_with_the_crop(demo, tmp_path):

@@ -19,7 +19,7 @@ import math
 import os
 import re
 import time
-from dataclasses import MISSING, asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -460,7 +460,7 @@ def parse_args(argv=None):
         for f in fields(cls):
             if f.name in skip:
                 continue
-            kind = type(f.default) if f.default is not MISSING else str
+            kind = type(f.default)                                      # every field has a default
             kw = {"nargs": "+", "type": type(f.default[0])} if kind is tuple else {"type": kind}
             if kind is bool:
                 kw = {"action": argparse.BooleanOptionalAction}
