@@ -70,9 +70,10 @@ class Episode:
         return terminated or truncated
 
 
-def run_condition(envs, policy, shift, episodes, seed, levels, exec_steps, videos=0, progress=None):
+def run_condition(envs, policy, shift, episodes, seed, levels, exec_steps, videos=0, progress=None, nominal=None):
     """Every episode of one condition, up to len(envs) at a time: one batched policy call per chunk for all live
-    episodes (policy None: the scripted expert, one action per call). Returns the finished Episodes in order."""
+    episodes (policy None: the scripted expert, one action per call). nominal: (K, viewmat) of the agentview given
+    to the policy in place of the true one (a probe: only the world tokens read it). Returns the Episodes in order."""
     queue, live, done = list(range(episodes)), [], []
     device = next(policy.parameters()).device if policy is not None else "cpu"
     while queue or live:
@@ -85,7 +86,10 @@ def run_condition(envs, policy, shift, episodes, seed, levels, exec_steps, video
         else:
             cfg = policy.cfg
             noise = torch.stack([torch.randn(cfg.chunk, cfg.action_dim, generator=ep.noise) for ep in live])
-            chunks = policy.sample_actions(obs_to_batch([ep.obs for ep in live], device), noise.to(device))
+            batch = obs_to_batch([ep.obs for ep in live], device)
+            if nominal is not None:
+                batch["K"][:, 0], batch["viewmat"][:, 0] = (torch.from_numpy(x).to(device) for x in nominal)
+            chunks = policy.sample_actions(batch, noise.to(device))
             chunks = chunks.cpu().numpy()[:, :exec_steps]                # (B, exec_steps, 4)
         for ep, chunk in zip(list(live), chunks):                        # only the chunk's last obs is read
             if any(ep.step(a, observe=policy is not None and j == len(chunk) - 1) for j, a in enumerate(chunk)):
@@ -112,18 +116,23 @@ def write_video(path, frames, success, fps=10):
 
 
 def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos=3, batch=50, progress=True,
-             meta=None):
+             meta=None, nominal_camera=False):
     """Run `episodes` episodes per shift over `levels`, `batch` at a time; returns the report dict (also written
-    as JSON, with videos). policy None: the scripted expert."""
+    as JSON, with videos). policy None: the scripted expert. nominal_camera: the policy is told the unshifted
+    agentview calibration whatever the shift (a probe of the world tokens' calibration input)."""
     os.makedirs(out_dir, exist_ok=True)
     size = policy.cfg.image_size if policy is not None else 64
     envs = [sim.PickPlaceEnv(image_size=size) for _ in range(max(1, min(batch, episodes)))]
+    nominal = None
+    if nominal_camera:                                                   # evaluation cameras are not jittered
+        envs[0].reset(seed=seed)
+        nominal = tuple(x[0] for x in envs[0].cameras())
     records = []
     for shift in shifts:
         lv = [None] if shift == "standard" else list(levels)            # standard has no strength
         show = (lambda d: print(f"\r{shift}: {len(d)}/{episodes} episodes, {sum(e.info['success'] for e in d)} "
                                 f"successes", end="", flush=True)) if progress else None
-        for ep in run_condition(envs, policy, shift, episodes, seed, lv, exec_steps, videos, show):
+        for ep in run_condition(envs, policy, shift, episodes, seed, lv, exec_steps, videos, show, nominal):
             records.append({"seed": ep.seed, "shift": shift, "level": ep.level, "task": list(ep.task),
                             "success": bool(ep.info["success"]), "outcome": ep.info["outcome"], "steps": ep.steps})
             if ep.frames:
@@ -133,7 +142,7 @@ def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos
     for env in envs:
         env.renderer.close()
     report = {**(meta or {}), "episodes": records, "rates": rates(records, shifts), "levels": list(levels),
-              "exec_steps": exec_steps}
+              "exec_steps": exec_steps, "nominal_camera": nominal_camera}
     tmp = os.path.join(out_dir, "report.json.tmp")
     with open(tmp, "w") as f:
         json.dump(report, f, indent=1)
@@ -322,6 +331,101 @@ def world_figure(policy, path, seed=VAL_SEED, t=20):
     return path
 
 
+def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, data_dir="data/world_val"):
+    """The decoded world measured on held-out frames: every `every`-th step of expert episodes of validation seeds
+    (fixed camera, cached in data_dir). Each render at full size, both views, against the simulator's image:
+    PSNR (dB) and depth L1 (cm) on object pixels (any body but the world's: gripper, cube, plates) and on table
+    pixels (the world body: table and floor); for residual futures the end-point error (cm) of m * delta_mu
+    against the exact 3D flow on moving Gaussians, next to predicting no motion. Returns rows of a table."""
+    cfg = policy.cfg
+    if policy.head is None:
+        raise ValueError(f"variant {cfg.variant!r} has no World Representation Head to measure")
+    eps = sim.load_demos(sim.collect(episodes, seed=seed, out_dir=data_dir, image_size=cfg.image_size,
+                                     camera_jitter=False, verbose=False))
+    s, sums = cfg.image_size // cfg.field_size, {("current", "mse object"): [0.0, 0]}  # current first
+    policy = policy.eval()
+    for ep in eps:
+        T, ts = len(ep["state"]), np.arange(0, len(ep["state"]), every)
+        batch = obs_to_batch([{**{k: ep[k][t] for k in ("rgb", "state", "K", "viewmat")},
+                               "instruction": ep["instruction"]} for t in ts], "cpu")
+        with torch.no_grad():
+            world = policy.decode_world(policy.encode(batch), batch, torch.arange(len(ts)))
+        renders = [("current", world, ts)]
+        for slot, h in enumerate(cfg.horizons if cfg.has_future else ()):
+            ok = ts + h < T
+            renders.append((f"future t+{h}", {k: world["future"][k][ok, slot] for k in losses.GAUSS}, ts[ok] + h))
+            if world["future"]["motion"] is not None:                    # residual futures: flow per Gaussian
+                src = lambda x: x[ts[ok]][:, :, s // 2::s, s // 2::s]   # noqa: E731  each Gaussian's pixel
+                flow, static = sim.scene_flow(src(ep["depth"]), ep["K"][ts[ok]], ep["viewmat"][ts[ok]],
+                                              src(ep["seg"]), src(ep["valid"]), ep["poses"][ts[ok]][:, None],
+                                              ep["poses"][ts[ok] + h][:, None], stride=s)
+                moving = torch.from_numpy((src(ep["valid"]) & (src(ep["seg"]) >= 0) & ~static).reshape(len(flow), -1))
+                flow = torch.from_numpy(flow.reshape(len(flow), -1, 3))  # (n, N, 3) in the Gaussians' order
+                motion = world["future"]["motion"][ok, slot]
+                _accumulate(sums, (f"future t+{h}", "flow"), (motion - flow).norm(dim=-1) * 100, moving)
+                _accumulate(sums, (f"future t+{h}", "no motion"), flow.norm(dim=-1) * 100, moving)
+        for name, gauss, at in renders:
+            if len(at) == 0:
+                continue
+            tgt = {"rgb": torch.from_numpy(ep["rgb"][at]).flatten(0, 1).permute(0, 3, 1, 2).float() / 255,
+                   "K": torch.from_numpy(ep["K"][at]).flatten(0, 1),
+                   "viewmat": torch.from_numpy(ep["viewmat"][at]).flatten(0, 1)}
+            with torch.no_grad():
+                rgb, depth, _ = losses.render(losses.per_view(gauss, cfg.n_views), tgt)
+            seg = torch.from_numpy(ep["seg"][at]).flatten(0, 1)[:, None]  # (n*V, 1, H, W)
+            valid = torch.from_numpy(ep["valid"][at]).flatten(0, 1)[:, None]
+            err = ((rgb - tgt["rgb"]) ** 2).mean(1, keepdim=True)
+            derr = (depth - torch.from_numpy(ep["depth"][at]).flatten(0, 1)[:, None]).abs() * 100
+            for region, mask in (("object", valid & (seg > 0)), ("table", valid & (seg == 0))):
+                _accumulate(sums, (name, "mse " + region), err, mask)
+                _accumulate(sums, (name, "depth " + region), derr, mask)
+    mean = lambda key: sums[key][0] / max(sums[key][1], 1)              # noqa: E731
+    rows = []
+    for name in dict.fromkeys(k[0] for k in sums):
+        row = {"render": name}
+        for region in ("object", "table"):
+            row[f"PSNR {region} (dB)"] = -10 * math.log10(max(mean((name, "mse " + region)), 1e-10))
+            row[f"depth L1 {region} (cm)"] = mean((name, "depth " + region))
+        if (name, "flow") in sums:
+            row["flow EPE (cm)"], row["no-motion EPE (cm)"] = mean((name, "flow")), mean((name, "no motion"))
+        rows.append(row)
+    return rows
+
+
+def feature_change(policy, shifts=("camera", "light", "background"), episodes=20, seed=VAL_SEED):
+    """How far a shift moves the policy's features: the relative change |f(shifted) - f(standard)| / |f(standard)|
+    of the stem's output and of the backbone's output (image and word tokens) on the first frame of the same
+    validation seeds (same layout), levels 1-5 in turn, averaged over episodes. Returns {shift: (stem, backbone)}."""
+    env, policy = sim.PickPlaceEnv(image_size=policy.cfg.image_size), policy.eval()
+
+    def features(shift):
+        obs = [env.reset(seed=seed + i, options={"shift": shift, "level": LEVELS[i % len(LEVELS)]})[0]
+               for i in range(episodes)]
+        with torch.no_grad():
+            prefix = policy.encode(obs_to_batch(obs, "cpu"))
+        return prefix.img_feat.flatten(1), prefix.h_vl.flatten(1)      # (E, V*d*g*g), (E, L*d)
+
+    base = features("standard")
+    change = lambda a, b: float(((a - b).norm(dim=1) / b.norm(dim=1)).mean())  # noqa: E731
+    return {shift: tuple(change(f, b) for f, b in zip(features(shift), base)) for shift in shifts}
+
+
+def markdown(rows):
+    """A list of dicts -> a markdown table, one column per key seen (blank where a row lacks it), floats to 3
+    significant digits."""
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    cell = lambda v: f"{v:.3g}" if isinstance(v, float) else str(v)   # noqa: E731
+    return "\n".join([f"| {' | '.join(keys)} |", "|---" * len(keys) + "|"]
+                     + [f"| {' | '.join(cell(r[k]) if k in r else '' for k in keys)} |" for r in rows])
+
+
+def _accumulate(sums, key, x, mask):
+    """sums[key] += [sum of x over mask, pixels in mask]."""
+    entry = sums.setdefault(key, [0.0, 0])
+    entry[0] += float((x * mask).sum())
+    entry[1] += int(mask.expand_as(x).sum())
+
+
 def after_training(ckpt_path, episodes):
     """What train.py runs at the end: a short standard evaluation (none for episodes=0) and, for variants with a
     head, the decoded-world figure."""
@@ -348,7 +452,12 @@ def main(argv=None):
     p.add_argument("--videos", type=int, default=3, help="MP4s of the first episodes of each condition")
     p.add_argument("--out", default="", help="report folder (default: <ckpt folder>/eval_<shift>)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--visualize", action="store_true", help="write the decoded-world figure and stop")
+    p.add_argument("--visualize", action="store_true", help="the decoded-world figure and its errors on held-out "
+                   "frames (world_metrics), then stop")
+    p.add_argument("--probe", action="store_true", help="how far camera, light and background move the stem's and "
+                   "the backbone's features (feature_change), then stop")
+    p.add_argument("--nominal-camera", action="store_true", help="tell the policy the unshifted agentview "
+                   "calibration (a probe of the world tokens' input)")
     p.add_argument("--latency", action="store_true", help="time one action chunk against pi05 and stop")
     p.add_argument("--pi05-ckpt", default="runs/pi05/ckpt.pt", help="baseline checkpoint for --latency")
     p.add_argument("--compare", nargs="+", metavar="REPORT", help="print the main table from report.json files "
@@ -393,18 +502,26 @@ def main(argv=None):
             raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk length), got {args.exec_steps}")
         if args.visualize:
             print("figure:", world_figure(policy, os.path.join(os.path.dirname(args.ckpt), "world.png")))
+            print(markdown(world_metrics(policy)))
             return 0
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     policy = policy.deploy().to(args.device)
+    if args.probe:
+        print(markdown([{"shift": k, "stem change": a, "backbone change": b}
+                        for k, (a, b) in feature_change(policy).items()]))
+        return 0
     if args.latency:
         latency(policy, args.pi05_ckpt)
         return 0
     out = args.out or os.path.join(os.path.dirname(args.ckpt), tag)
+    meta = report_meta(ckpt, args.ckpt)
+    if args.nominal_camera:                                              # its own column in --compare
+        meta["run"] += " (nominal camera)"
     t0 = time.perf_counter()
     report = evaluate(policy, shifts, args.episodes, args.seed, levels, args.exec_steps, out, args.videos,
-                      args.batch, meta=report_meta(ckpt, args.ckpt))
+                      args.batch, meta=meta, nominal_camera=args.nominal_camera)
     print_table(report)
     print(f"report: {os.path.join(out, 'report.json')} ({len(report['episodes'])} episodes in "
           f"{time.perf_counter() - t0:.0f} s, {args.batch} at a time)")

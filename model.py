@@ -51,6 +51,7 @@ class ModelConfig:
     field_size: int = 16            # Gaussians per view side, pixel-aligned with the image
     field_dim: int = 64             # channels C of the Gaussian feature field F^G
     detach_image_features: bool = False  # sg[f^img] as well: the head's RGB terms do not train the policy's stem
+    camera_frame_rays: bool = False  # state tokens' rays in the agentview's own frame: blind to its pose
     depth_min: float = 0.05         # metres, lower end of the bounded depth activation
     depth_max: float = 2.0          # metres, upper end of the bounded depth activation
     scale_log_range: float = 3.0    # Gaussian scale = one field-pixel footprint * exp(+-scale_log_range * tanh(.))
@@ -245,7 +246,8 @@ class Backbone(nn.Module):
 
 class WorldTokens(nn.Module):
     """Z^S and Z^P (eq:world_tokens). State tokens: one learned token per cell of a sqrt x sqrt grid over the agentview
-    image, plus a calibrated ray embedding (world-frame Pluecker ray through the cell centre, through an MLP).
+    image, plus a calibrated ray embedding (world-frame Pluecker ray through the cell centre, through an MLP; with
+    camera_frame_rays the ray in the agentview's own frame, which a moved camera does not change).
     Prediction tokens: one learned token per horizon slot plus a fixed sinusoidal embedding of that horizon."""
 
     def __init__(self, cfg):
@@ -259,6 +261,8 @@ class WorldTokens(nn.Module):
 
     def forward(self, K, viewmat):
         B, g = K.shape[0], math.isqrt(self.cfg.n_state_tokens)
+        if self.cfg.camera_frame_rays:  # identity pose: the rays depend on K alone, a moved camera looks the same
+            viewmat = torch.eye(4, device=K.device, dtype=K.dtype).expand_as(viewmat)
         origin, direction = camera_rays(K[:, :1], viewmat[:, :1], g, g, self.cfg.image_size)  # agentview
         direction = F.normalize(direction[:, 0].flatten(1, 2), dim=-1)  # (B, N_s, 3) unit, world frame
         origin = origin[:, 0, 0].expand_as(direction)  # (B, N_s, 3) camera centre

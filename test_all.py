@@ -2,6 +2,7 @@
 (MuJoCo's own renderer, a dense all-pairs rasterizer and a literal per-pixel loop, hand-computed losses)."""
 import dataclasses
 import functools
+import glob
 import json
 import math
 import os
@@ -1070,6 +1071,19 @@ def test_detached_image_features_keep_the_head_out_of_the_stem():
     assert grads[0] > 0 and grads[1] == 0
 
 
+def test_camera_frame_rays_make_the_world_tokens_blind_to_the_camera_pose():
+    for blind in (False, True):
+        cfg = tiny_cfg("tokens", camera_frame_rays=blind)
+        policy, batch = make_policy(cfg), make_batch(cfg)
+        moved = batch["viewmat"].clone()
+        moved[:, 0, :3, 3] += 0.2                                        # the agentview moved 20 cm
+        a, b = policy.world(batch["K"], batch["viewmat"]), policy.world(batch["K"], moved)
+        assert torch.equal(a, b) == blind
+    wider = batch["K"].clone()
+    wider[:, 0, :2, :2] *= 0.8                                           # the intrinsics still count
+    assert not torch.equal(policy.world(wider, batch["viewmat"]), a)
+
+
 def test_pi05_has_no_world_tokens_and_ignores_calibration():
     cfg = tiny_cfg("pi05")
     policy, batch = make_policy(cfg), make_batch(cfg)
@@ -1479,6 +1493,42 @@ def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run):
     assert np.abs(runs[0][0].final_state - runs[0][1].final_state).max() > 1e-3  # the episodes differ
 
 
+def test_nominal_camera_probe_tells_the_policy_the_unshifted_calibration(tiny_run):
+    _, out = tiny_run
+    policy = model.Policy.from_checkpoint(model.load_checkpoint(os.path.join(out, "ckpt.pt"))).deploy()
+    env = sim.PickPlaceEnv()
+    env.reset(seed=evaluate.VAL_SEED)
+    nominal = env.cameras()
+    seen, sample = [], policy.sample_actions
+    policy.sample_actions = lambda batch, noise: seen.append(batch["viewmat"][:, 0].clone()) or sample(batch, noise)
+    for flag in (True, False):
+        seen.clear()
+        evaluate.run_condition([env], policy, "camera", 1, evaluate.VAL_SEED + 4, [5], 2,
+                               nominal=(nominal[0][0], nominal[1][0]) if flag else None)
+        told = all(torch.allclose(v, torch.from_numpy(nominal[1][0])) for v in seen)
+        assert seen and told == flag                                     # level 5: the true camera moved
+
+
+def test_feature_change_is_zero_without_a_shift_and_positive_with_one(tiny_run):
+    _, out = tiny_run
+    policy = model.Policy.from_checkpoint(model.load_checkpoint(os.path.join(out, "ckpt.pt"))).deploy()
+    change = evaluate.feature_change(policy, shifts=("standard", "background"), episodes=2)
+    assert change["standard"] == (0.0, 0.0) and min(change["background"]) > 0
+
+
+def test_gradient_norms_show_which_term_reaches_which_part(tiny_run):
+    """The action loss never reaches the head, and no world term reaches the Action Expert."""
+    _, out = tiny_run
+    table = train.gradient_norms(os.path.join(out, "ckpt.pt"), batches=2).splitlines()
+    header = [c.strip() for c in table[0].strip("|").split("|")]
+    rows = {r.strip("|").split("|")[0].strip(): [float(c) for c in r.strip("|").split("|")[1:]] for r in table[2:]}
+    assert header[1:] == [g for g, _ in train.GROUPS] and {"act", "cur_rgb", "fut_flow"} <= set(rows)
+    col = {g: i for i, (g, _) in enumerate(train.GROUPS)}
+    assert rows["act"][col["head"]] == 0 and rows["act"][col["expert"]] > 0
+    assert all(v[col["expert"]] == 0 and v[col["head"]] > 0 for k, v in rows.items() if k != "act")
+    assert rows["cur_rgb"][col["stem"]] > 0                              # f^img not detached by default
+
+
 def test_the_expert_solves_every_level_of_the_layout_shift(tmp_path):
     report = evaluate.evaluate(None, ["layout"], 5, evaluate.VAL_SEED, evaluate.LEVELS, 1, str(tmp_path), videos=0,
                                progress=False)
@@ -1643,3 +1693,57 @@ def test_gaussian_source_pixels_agree_between_model_and_sim(demo):
     b = model.unproject(torch.from_numpy(depth)[None].double(), torch.from_numpy(K)[None].double(),
                         torch.from_numpy(viewmat)[None].double(), 64)[0]
     assert a.shape == (2, f, f, 3) and np.allclose(a, b.numpy(), atol=1e-5)
+
+
+class TrueWorldPolicy:
+    """Stands in for a policy whose head decodes the exact world: one Gaussian per field pixel at its true depth
+    and colour, moved by the exact 3D flow (the best a pixel-aligned field can do); `wrong`: grey, 20% too far."""
+
+    def __init__(self, data_dir, wrong=False):
+        self.cfg, self.head, self.data_dir, self.calls, self.wrong = model.ModelConfig(), True, data_dir, 0, wrong
+
+    def eval(self):
+        return self
+
+    def encode(self, batch):
+        return batch
+
+    def decode_world(self, prefix, batch, rows):
+        cfg, s = self.cfg, self.cfg.image_size // self.cfg.field_size
+        ep = sim.load_demos(sorted(glob.glob(os.path.join(self.data_dir, "*.npz"))))[self.calls]
+        self.calls += 1
+        ts = np.arange(0, len(ep["state"]), 4)[rows.numpy()]
+        src = lambda x, t: x[t][:, :, s // 2::s, s // 2::s]  # noqa: E731
+        depth = src(ep["depth"], ts)
+        means = sim.unproject(depth * (1.2 if self.wrong else 1.0), ep["K"][ts], ep["viewmat"][ts], stride=s)
+        focal = ep["K"][ts][:, :, 0, 0][:, :, None, None]
+        sh = np.zeros((*depth.shape, 4, 3), np.float32)
+        sh[..., 0, :] = 0.0 if self.wrong else (src(ep["rgb"], ts) / 255.0 - 0.5) / splat.SH_C0
+        flat = lambda x: torch.from_numpy(np.ascontiguousarray(x, np.float32)).flatten(1, 3)  # noqa: E731
+        world = {"means": flat(means), "quats": flat(np.broadcast_to([1.0, 0, 0, 0], (*depth.shape, 4))),
+                 "scales": flat(np.repeat((0.6 * depth * s / focal)[..., None], 3, -1)),
+                 "opacities": flat(np.where(src(ep["valid"], ts), 0.99, 0.0)), "sh": flat(sh)}
+        future = {k: [] for k in (*losses.GAUSS, "motion")}
+        for h in cfg.horizons:
+            th = np.minimum(ts + h, len(ep["state"]) - 1)
+            flow, _ = sim.scene_flow(depth, ep["K"][ts], ep["viewmat"][ts], src(ep["seg"], ts),
+                                     src(ep["valid"], ts), ep["poses"][ts][:, None], ep["poses"][th][:, None], stride=s)
+            for k in losses.GAUSS:
+                future[k].append(world[k] + flat(flow) if k == "means" else world[k])
+            future["motion"].append(flat(flow))
+        world["future"] = {k: torch.stack(v, 1) for k, v in future.items()}  # (n, Hn, N, ...)
+        return world
+
+
+def test_world_metrics_tell_the_true_world_from_a_wrong_one(tmp_path):
+    """`pytest -k true_world -s` prints the exact world's figures: the ceiling of a 16 x 16 pixel-aligned field."""
+    true, wrong = (evaluate.world_metrics(TrueWorldPolicy(str(tmp_path), w), episodes=1, data_dir=str(tmp_path))
+                   for w in (False, True))
+    print(evaluate.markdown(true))
+    assert [r["render"] for r in true] == ["current"] + [f"future t+{h}" for h in model.ModelConfig().horizons]
+    for t, w in zip(true, wrong):
+        for region in ("object", "table"):
+            assert t[f"PSNR {region} (dB)"] > w[f"PSNR {region} (dB)"] + 3, (t, w)
+            assert t[f"depth L1 {region} (cm)"] < min(3, w[f"depth L1 {region} (cm)"] / 2), (t, w)
+        if t["render"] != "current":                                    # the exact flow, against no motion
+            assert t["flow EPE (cm)"] < 1e-3 and t["no-motion EPE (cm)"] > 1

@@ -259,6 +259,50 @@ def bench(cfg, variants, steps=20):
               f"| {np.median(times[v]) / base:.2f} |")
 
 
+GROUPS = (("stem", "backbone.stem"), ("backbone", "backbone."), ("world tokens", "world."), ("expert", "expert."),
+          ("head", "head."))                                            # first matching prefix wins
+
+
+def gradient_norms(ckpt_path, batches=20):
+    """Where each weighted term of the loss pushes: the norm of its gradient in each parameter group (GROUPS) of
+    the checkpoint's training weights, averaged over `batches` training batches, as a markdown table. The
+    policy's groups share one clip norm (clip_gradients), so a world term larger there than L_act shrinks the
+    action step."""
+    ckpt = model.load_checkpoint(ckpt_path)
+    cfg, weights = TrainConfig(**ckpt["train_config"]), losses.LossWeights(**ckpt["loss_weights"])
+    policy = model.Policy.from_checkpoint(ckpt, weights="model").train()
+    files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=demo_dir(cfg), camera_jitter=cfg.camera_jitter,
+                        verbose=False)
+    demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
+    named = [(n, p) for n, p in policy.named_parameters()]
+    group = [next(g for g, prefix in GROUPS if n.startswith(prefix)) for n, _ in named]
+    rng, norms = np.random.default_rng(0), {}
+    keep = cfg.render_batch if policy.cfg.has_head else 0
+    for _ in range(batches):
+        idx = rng.integers(0, demos.n, cfg.batch_size)
+        batch = demos.policy_batch(idx, rng, cfg.shift_pad, keep)
+        out = policy(batch, world_index=torch.arange(keep) if keep else None)
+        terms = {"act": losses.action_loss(out)}
+        if keep:
+            targets = demos.world_targets(idx[:keep], rng, cfg, policy.cfg.has_future)
+            _, cur, _ = losses.current_loss(out["world"], targets["cur"], weights)
+            terms.update({f"cur_{k}": weights.cur * getattr(weights, k) * v for k, v in cur.items()})
+            if policy.cfg.has_future:
+                _, fut, _ = losses.future_loss(out["world"]["future"], targets["fut"], weights)
+                terms.update({f"fut_{k}": weights.fut * getattr(weights, k) * v for k, v in fut.items()})
+        for name, term in terms.items():
+            grads = torch.autograd.grad(term, [p for _, p in named], retain_graph=True, allow_unused=True)
+            sq = {g: 0.0 for g, _ in GROUPS}
+            for g, grad in zip(group, grads):
+                sq[g] += 0.0 if grad is None else float(grad.pow(2).sum())
+            for g in sq:
+                norms.setdefault(name, {}).setdefault(g, []).append(math.sqrt(sq[g]))
+    lines = [f"| term (weighted) | {' | '.join(g for g, _ in GROUPS)} |", "|---" * (len(GROUPS) + 1) + "|"]
+    lines += [f"| {name} | " + " | ".join(f"{np.mean(per[g]):.2e}" for g, _ in GROUPS) + " |"
+              for name, per in norms.items()]
+    return "\n".join(lines)
+
+
 def profile_step(cfg, variant="full", steps=5):
     """Where one training step's time goes: torch.profiler over `steps` steps (after 2 warm-up steps), summed
     by the labels train_step, Policy.forward and losses.render put on each part."""
@@ -471,6 +515,7 @@ def parse_args(argv=None):
     p.add_argument("--resume", action="store_true", help="continue <out>/ckpt.pt as it was configured")
     p.add_argument("--bench", action="store_true", help="parameters and ms per training step of every variant")
     p.add_argument("--profile", action="store_true", help="where one training step of --variant spends its time")
+    p.add_argument("--grad-norms", action="store_true", help="per-term gradient norms of <out>/ckpt.pt, by group")
     args = vars(p.parse_args(argv))
     args = {k: tuple(v) if isinstance(v, list) else v for k, v in args.items()}  # tuple fields (nargs="+")
     given = {**(TINY if args["tiny"] else {}), **args}
@@ -493,6 +538,9 @@ def main(argv=None):
         return
     if args["profile"]:
         profile_step(cfg, cfg.variant)
+        return
+    if args["grad_norms"]:
+        print(gradient_norms(os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")))
         return
     ckpt_path, _ = train(cfg, weights, model_fields, resume=args["resume"])
     if int(os.environ.get("RANK", "0")) == 0:
