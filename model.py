@@ -50,7 +50,7 @@ class ModelConfig:
     horizons: tuple = (2, 4, 6, 8)  # prediction horizons in control steps, len == n_pred_tokens
     field_size: int = 16            # Gaussians per view side, pixel-aligned with the image
     field_dim: int = 64             # channels C of the Gaussian feature field F^G
-    detach_image_features: bool = False  # sg[f^img] as well: the head's RGB terms do not train the policy's stem
+    detach_image_features: bool = True  # sg[f^img] too: the head's colours do not train the policy's stem
     camera_frame_rays: bool = False  # state tokens' rays in the agentview's own frame: blind to its pose
     depth_min: float = 0.05         # metres, lower end of the bounded depth activation
     depth_max: float = 2.0          # metres, upper end of the bounded depth activation
@@ -363,7 +363,9 @@ class WorldHead(nn.Module):
         grid = h_state.transpose(1, 2).unflatten(2, (g, g))  # (B, d, g, g), Grid(H^S)
         grid = grid[:, None] + self.view_emb[:, :, None, None]  # (B, V, d, g, g)
         field = self.d_state(grid.flatten(0, 1)).unflatten(0, (B, V))  # (B, V, C, f, f) F^G, eq:state_decode
-        img_feat = img_feat.detach() if cfg.detach_image_features else img_feat  # f^img: the stem's features
+        # f^img is the from-scratch stem the policy itself uses (the paper's is a pretrained encoder): detached by
+        # default, else RGB reconstruction retrains the policy's only visual features (results/README.md)
+        img_feat = img_feat.detach() if cfg.detach_image_features else img_feat
         img = self.img_proj(img_feat.flatten(0, 1))  # (B*V, C, g, g), projected before the (linear) resampling
         img = F.interpolate(img, size=(f, f), mode="bilinear", align_corners=False).unflatten(0, (B, V))  # (B,V,C,f,f)
         world = self.current(field, img, K, viewmat)

@@ -1462,6 +1462,10 @@ def test_run_label_names_what_a_run_changed_of_the_recipe():
         "full (render_views=2)"                                          # seed and folder are not the recipe
     pi05 = dataclasses.replace(cfg, variant="pi05")
     assert train.run_label(pi05, model.ModelConfig(variant="pi05", vocab=VOCAB), w) == "pi05"
+    pi05_cfg = model.ModelConfig(variant="pi05", vocab=VOCAB, detach_image_features=False, camera_frame_rays=True)
+    assert train.run_label(dataclasses.replace(pi05, render_batch=1), pi05_cfg, w) == "pi05"  # settings it never reads
+    tokens_cfg = model.ModelConfig(variant="tokens", vocab=VOCAB, camera_frame_rays=True)
+    assert train.run_label(dataclasses.replace(cfg, variant="tokens"), tokens_cfg, w) == "tokens (camera_frame_rays=True)"
 
 
 def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
@@ -1516,6 +1520,16 @@ def test_feature_change_is_zero_without_a_shift_and_positive_with_one(tiny_run):
     assert change["standard"] == (0.0, 0.0) and min(change["background"]) > 0
 
 
+def test_visualize_and_probe_print_their_tables(tiny_run, tmp_path, monkeypatch, capsys):
+    _, out = tiny_run
+    monkeypatch.chdir(tmp_path)                                          # the held-out frames' cache: data/world_val
+    ckpt = os.path.join(out, "ckpt.pt")
+    assert evaluate.main(["--ckpt", ckpt, "--visualize"]) == 0 and evaluate.main(["--ckpt", ckpt, "--probe"]) == 0
+    text = capsys.readouterr().out
+    assert "| current |" in text and "| future t+8 |" in text and "| background |" in text
+    assert os.path.getsize(os.path.join(out, "world.png")) > 1000
+
+
 def test_gradient_norms_show_which_term_reaches_which_part(tiny_run):
     """The action loss never reaches the head, and no world term reaches the Action Expert."""
     _, out = tiny_run
@@ -1526,7 +1540,7 @@ def test_gradient_norms_show_which_term_reaches_which_part(tiny_run):
     col = {g: i for i, (g, _) in enumerate(train.GROUPS)}
     assert rows["act"][col["head"]] == 0 and rows["act"][col["expert"]] > 0
     assert all(v[col["expert"]] == 0 and v[col["head"]] > 0 for k, v in rows.items() if k != "act")
-    assert rows["cur_rgb"][col["stem"]] > 0                              # f^img not detached by default
+    assert rows["cur_rgb"][col["stem"]] > 0                  # through the geometry, sg[f^img] notwithstanding
 
 
 def test_the_expert_solves_every_level_of_the_layout_shift(tmp_path):

@@ -48,7 +48,7 @@ class TrainConfig:
     grad_clip: float = 1.0       # max gradient norm, of the policy and of the head each on its own
     ema: float = 0.999           # decay of the weight EMA used for evaluation
     shift_pad: int = 4           # random-shift augmentation of the policy's images, pixels
-    render_batch: int = 1        # samples of the batch whose worlds are decoded and rendered each step
+    render_batch: int = 4        # samples of the batch whose worlds are decoded and rendered each step
     render_horizons: int = 1     # horizon slots rendered each step (drawn at random)
     render_views: int = 1        # camera views rendered each step (drawn at random; the world is shared by both)
     render_size: int = 32        # supervision images are rendered at this size (targets area-downsampled)
@@ -81,6 +81,9 @@ TINY = {"episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch":
         "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0,                       # TrainConfig
         "d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # model.ModelConfig
 NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every")
+HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "detach_image_features", "field_size",
+             "field_dim", "depth_min", "depth_max", "scale_log_range")
+TOKENS_ONLY = ("camera_frame_rays", "n_state_tokens", "n_pred_tokens", "horizons")
 
 
 def demo_dir(cfg):
@@ -106,11 +109,13 @@ def run_label(cfg, mcfg, weights):
     evaluation reports are grouped by it."""
     w0, off = losses.LossWeights(), []
     for name, value in asdict(weights).items():
-        if value != getattr(w0, name):
+        if value != getattr(w0, name) and mcfg.has_head:
             off.append(f"no-{name}" if value == 0 else f"lambda_{name}={value}")
-    m0, t0 = asdict(model.ModelConfig(variant=mcfg.variant)), TrainConfig()
-    more = [f"{k}={v}" for k, v in asdict(mcfg).items() if k not in ("vocab", "variant") and v != m0[k]]
-    more += [f"{k}={v}" for k, v in asdict(cfg).items() if k not in NOT_RECIPE and v != getattr(t0, k)]
+    unused = {*NOT_RECIPE, "vocab", "variant", *(() if mcfg.has_head else HEAD_ONLY),
+              *(() if mcfg.has_world_tokens else TOKENS_ONLY)}                # settings this variant never reads
+    m0, t0 = asdict(model.ModelConfig(variant=mcfg.variant)), asdict(TrainConfig())
+    more = [f"{k}={v}" for k, v in [*asdict(mcfg).items(), *asdict(cfg).items()]
+            if k not in unused and v != {**m0, **t0}[k]]
     return " ".join([cfg.variant, *off]) + (f" ({', '.join(more)})" if more else "")
 
 
