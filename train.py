@@ -279,7 +279,7 @@ def gradient_norms(ckpt_path, batches=20):
     files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=demo_dir(cfg), camera_jitter=cfg.camera_jitter,
                         verbose=False)
     demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
-    named = [(n, p) for n, p in policy.named_parameters()]
+    named = list(policy.named_parameters())
     group = [next(g for g, prefix in GROUPS if n.startswith(prefix)) for n, _ in named]
     rng, norms = np.random.default_rng(0), {}
     keep = cfg.render_batch if policy.cfg.has_head else 0
@@ -302,10 +302,8 @@ def gradient_norms(ckpt_path, batches=20):
                 sq[g] += 0.0 if grad is None else float(grad.pow(2).sum())
             for g in sq:
                 norms.setdefault(name, {}).setdefault(g, []).append(math.sqrt(sq[g]))
-    lines = [f"| term (weighted) | {' | '.join(g for g, _ in GROUPS)} |", "|---" * (len(GROUPS) + 1) + "|"]
-    lines += [f"| {name} | " + " | ".join(f"{np.mean(per[g]):.2e}" for g, _ in GROUPS) + " |"
-              for name, per in norms.items()]
-    return "\n".join(lines)
+    return evaluate.markdown([{"term (weighted)": name, **{g: float(np.mean(per[g])) for g, _ in GROUPS}}
+                              for name, per in norms.items()])
 
 
 def profile_step(cfg, variant="full", steps=5):
