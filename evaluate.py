@@ -355,11 +355,8 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, data_dir="data/wor
             ok = ts + h < T
             renders.append((f"future t+{h}", {k: world["future"][k][ok, slot] for k in losses.GAUSS}, ts[ok] + h))
             if world["future"]["motion"] is not None:                    # residual futures: flow per Gaussian
-                src = lambda x: x[ts[ok]][:, :, s // 2::s, s // 2::s]   # noqa: E731  each Gaussian's pixel
-                flow, static = sim.scene_flow(src(ep["depth"]), ep["K"][ts[ok]], ep["viewmat"][ts[ok]],
-                                              src(ep["seg"]), src(ep["valid"]), ep["poses"][ts[ok]][:, None],
-                                              ep["poses"][ts[ok] + h][:, None], stride=s)
-                moving = torch.from_numpy((src(ep["valid"]) & (src(ep["seg"]) >= 0) & ~static).reshape(len(flow), -1))
+                flow, static, supervised = sim.gaussian_flow(ep, ts[ok], ts[ok] + h, s)
+                moving = torch.from_numpy((supervised & ~static).reshape(len(flow), -1))
                 flow = torch.from_numpy(flow.reshape(len(flow), -1, 3))  # (n, N, 3) in the Gaussians' order
                 motion = world["future"]["motion"][ok, slot]
                 _accumulate(sums, (f"future t+{h}", "flow"), (motion - flow).norm(dim=-1) * 100, moving)

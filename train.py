@@ -182,14 +182,11 @@ class Demos:
         th = idx[:, None] + self.horizons[slot]                          # (R, Hr) global step of t+h
         ok = th <= self.last[idx][:, None]                               # inside the episode
         th = np.where(ok, th, idx[:, None])
-        t = np.repeat(idx, len(slot))
-        src = lambda x: x[t][:, :, s // 2::s, s // 2::s]                # noqa: E731  each Gaussian's pixel
-        flow, static = sim.scene_flow(src(A["depth"]), A["K"][t], A["viewmat"][t], src(A["seg"]), src(A["valid"]),
-                                      A["poses"][t][:, None], A["poses"][th.ravel()][:, None], stride=s)
+        flow, static, supervised = sim.gaussian_flow(A, np.repeat(idx, len(slot)), th.ravel(), s)
         per_gauss = lambda x: torch.from_numpy(x.reshape(len(idx), len(slot), -1, *x.shape[4:]))  # noqa: E731
         targets["fut"] = {**self.images(th.ravel(), views, cfg.render_size),
                           "slot": torch.from_numpy(slot), "horizon_valid": torch.from_numpy(ok),
-                          "flow": per_gauss(flow), "flow_valid": per_gauss(src(A["valid"]) & (src(A["seg"]) >= 0)),
+                          "flow": per_gauss(flow), "flow_valid": per_gauss(supervised),
                           "static": per_gauss(static)}
         return targets
 
