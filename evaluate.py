@@ -116,13 +116,14 @@ def write_video(path, frames, success, fps=10):
 
 
 def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos=3, batch=50, progress=True,
-             meta=None, nominal_camera=False):
-    """Run `episodes` episodes per shift over `levels`, `batch` at a time; returns the report dict (also written
-    as JSON, with videos). policy None: the scripted expert. nominal_camera: the policy is told the unshifted
-    agentview calibration whatever the shift (a probe of the world tokens' calibration input)."""
+             meta=None, nominal_camera=False, tasks=1):
+    """Run `episodes` episodes per shift over `levels`, `batch` at a time, in a scene of `tasks` tasks (as the
+    policy was trained); returns the report dict (also written as JSON, with videos). policy None: the scripted
+    expert. nominal_camera: the policy is told the unshifted agentview calibration whatever the shift (a probe of
+    the world tokens' calibration input)."""
     os.makedirs(out_dir, exist_ok=True)
     size = policy.cfg.image_size if policy is not None else 64
-    envs = [sim.PickPlaceEnv(image_size=size) for _ in range(max(1, min(batch, episodes)))]
+    envs = [sim.PickPlaceEnv(image_size=size, tasks=tasks) for _ in range(max(1, min(batch, episodes)))]
     nominal = None
     if nominal_camera:                                                   # evaluation cameras are not jittered
         envs[0].reset(seed=seed)
@@ -142,7 +143,7 @@ def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos
     for env in envs:
         env.renderer.close()
     report = {**(meta or {}), "episodes": records, "rates": rates(records, shifts), "levels": list(levels),
-              "exec_steps": exec_steps, "nominal_camera": nominal_camera}
+              "exec_steps": exec_steps, "nominal_camera": nominal_camera, "tasks": tasks}
     tmp = os.path.join(out_dir, "report.json.tmp")
     with open(tmp, "w") as f:
         json.dump(report, f, indent=1)
@@ -167,6 +168,8 @@ def rates(records, shifts):
 
 
 def print_table(report):
+    """The report's table: per condition its success, interval, per-level success and outcome counts; with more
+    than one task, then each task's success and wrong-target shares over all conditions."""
     levels = [str(x) for x in report["levels"]]
     print("| condition | success | 95% CI | episodes | " + " | ".join(f"L{x}" for x in levels)
           + " | " + " | ".join(sim.OUTCOMES) + " |\n" + "|---" * (4 + len(levels) + len(sim.OUTCOMES)) + "|")
@@ -175,6 +178,14 @@ def print_table(report):
         per = [f"{100 * r['levels'][x]:.0f}" if x in r["levels"] else "" for x in levels]
         print(f"| {name} | {100 * r['success']:.1f} | {100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f} | "
               f"{r['episodes']} | " + " | ".join(per + [str(r["outcomes"][o]) for o in sim.OUTCOMES]) + " |")
+    tasks = list(dict.fromkeys(tuple(e["task"]) for e in report["episodes"]))
+    if len(tasks) > 1:                                                   # grounding: which task went wrong how
+        rows = []
+        for task in tasks:
+            mine = [e["outcome"] for e in report["episodes"] if tuple(e["task"]) == task]
+            rows.append({"task": " -> ".join(task), "episodes": len(mine),
+                         **{f"{o} %": 100 * mine.count(o) / len(mine) for o in sim.OUTCOMES}})
+        print(markdown(rows))
 
 
 def compare(paths, chart=None):
@@ -431,7 +442,7 @@ def after_training(ckpt_path, episodes):
     if episodes > 0:
         out_dir = os.path.join(os.path.dirname(ckpt_path), "eval")
         print_table(evaluate(policy.deploy(), ["standard"], episodes, EVAL_SEED, LEVELS, EXEC_STEPS, out_dir, videos=1,
-                             meta=report_meta(ckpt, ckpt_path)))
+                             meta=report_meta(ckpt, ckpt_path), tasks=ckpt["train_config"]["tasks"]))
     if policy.head is not None:
         print("figure:", world_figure(policy, os.path.join(os.path.dirname(ckpt_path), "world.png")))
 
@@ -441,6 +452,8 @@ def main(argv=None):
     p.add_argument("--shift", default="standard", help=f"one of {', '.join(sim.SHIFTS)}, or all")
     p.add_argument("--ckpt", default="runs/full/ckpt.pt", help="checkpoint written by train.py")
     p.add_argument("--expert", action="store_true", help="evaluate the scripted expert instead of a checkpoint")
+    p.add_argument("--tasks", type=int, default=1, help=f"the expert's scene: tasks 1..{len(sim.TASKS)} (a "
+                   "checkpoint is evaluated on the tasks it was trained on)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per condition, spread over the levels")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help=f"first episode seed (validation: {VAL_SEED})")
     p.add_argument("--level", type=int, default=None, help="one shift level 1-5 (default: 1-5 pooled)")
@@ -477,7 +490,7 @@ def main(argv=None):
         p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
     for name, value, lo, hi in (("level", args.level, 1, 5), ("episodes", args.episodes, 1, None),
                                 ("exec-steps", args.exec_steps, 1, None), ("batch", args.batch, 1, None),
-                                ("videos", args.videos, 0, None)):
+                                ("videos", args.videos, 0, None), ("tasks", args.tasks, 1, len(sim.TASKS))):
         if value is not None and (value < lo or (hi is not None and value > hi)):
             p.error(f"--{name} must be {f'in {lo}..{hi}' if hi else f'>= {lo}'}, got {value}")
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
@@ -489,7 +502,7 @@ def main(argv=None):
     if args.expert:
         out = args.out or os.path.join("runs", "expert", tag)
         report = evaluate(None, shifts, args.episodes, args.seed, levels, 1, out, args.videos, args.batch,
-                          meta={"variant": "expert", "run": "expert"})
+                          meta={"variant": "expert", "run": "expert"}, tasks=args.tasks)
         print_table(report)
         return 0
     try:
@@ -518,7 +531,7 @@ def main(argv=None):
         meta["run"] += " (nominal camera)"
     t0 = time.perf_counter()
     report = evaluate(policy, shifts, args.episodes, args.seed, levels, args.exec_steps, out, args.videos,
-                      args.batch, meta=meta, nominal_camera=args.nominal_camera)
+                      args.batch, meta=meta, nominal_camera=args.nominal_camera, tasks=ckpt["train_config"]["tasks"])
     print_table(report)
     print(f"report: {os.path.join(out, 'report.json')} ({len(report['episodes'])} episodes in "
           f"{time.perf_counter() - t0:.0f} s, {args.batch} at a time)")

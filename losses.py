@@ -6,6 +6,8 @@
   L_fut  each Future World G_{t+h} rendered with the cameras of t+h against the observation at t+h (RGB, depth),
          the 3D flow of each Gaussian against the exact flow of its source pixel (L_flow) and, for gated futures,
          static consistency (L_stat) (eq:future_objective).
+  L_target  with ModelConfig.target_readout only (not in the paper): the named object's and plate's world
+         positions read out of the words' states, squared error in decimetres, a grounding auxiliary.
 
 A pixel without a surface (valid = False) is excluded from depth and alpha: missing depth is never read as "far"
 or "transparent". Every term is computed and logged; its weight in LossWeights decides what it adds to the
@@ -33,6 +35,7 @@ class LossWeights:
     reg_scale: float = 0.05  # metres, the scale above which lambda_reg penalises
     flow: float = 10.0     # lambda_flow, L1 in metres between m * delta_mu and the exact 3D flow (flows are cm)
     stat: float = 10.0     # lambda_stat, |m * delta_mu| on pixels whose body did not move (gated futures only)
+    target: float = 1.0    # grounding auxiliary (not in the paper), with ModelConfig.target_readout only
 
     def __post_init__(self):
         for name, value in vars(self).items():
@@ -145,10 +148,14 @@ def action_loss(out):
 
 def total_loss(out, targets, w):
     """L = L_act + lambda_cur L_cur + lambda_fut L_fut (eq:joint_objective). out: the policy's forward dict;
-    targets: {"cur": ..., "fut": ...} for the samples the head decoded, or {} for variants without a head.
+    targets: {"cur": ..., "fut": ...} for the samples the head decoded ({} without a head), and "target"
+    (B, 2, 3) the named object's and plate's world positions when the policy reads them out (target_readout).
     Returns the loss and a dict of float terms for the log ("act", "cur_rgb", ..., "fut_flow", ...)."""
     loss = action_loss(out)
     log = {"act": loss}
+    if out.get("target") is not None:                                    # squared error in decimetres
+        log["target"] = ((out["target"] - targets["target"]) * 10).pow(2).mean()
+        loss = loss + w.target * log["target"]
     world = out["world"]
     if world is not None and "cur" in targets:
         l_cur, terms, _ = current_loss(world, targets["cur"], w)

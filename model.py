@@ -52,6 +52,7 @@ class ModelConfig:
     field_dim: int = 64             # channels C of the Gaussian feature field F^G
     detach_image_features: bool = True  # sg[f^img] too: the head's colours do not train the policy's stem
     camera_frame_rays: bool = False  # state tokens' rays in the agentview's own frame: blind to its pose
+    target_readout: bool = False    # training only: the words predict where the named object and plate are
     depth_min: float = 0.05         # metres, lower end of the bounded depth activation
     depth_max: float = 2.0          # metres, upper end of the bounded depth activation
     scale_log_range: float = 3.0    # Gaussian scale = one field-pixel footprint * exp(+-scale_log_range * tanh(.))
@@ -224,7 +225,8 @@ class Backbone(nn.Module):
         self.norm = nn.RMSNorm(d)
 
     def forward(self, rgb, ids, text_mask, world=None, out_rows=None):
-        """Returns the final hidden states (B, Lp, d), the per-layer K/V, the key mask and the stem features.
+        """Returns the final hidden states (B, Lp, d), the per-layer K/V, the key mask, the stem features and the
+        mean state of the words entering the last layer (B, d), whose keys and values the expert reads there.
         out_rows (training): the last layer computes its output for the world tokens of these samples only."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
@@ -236,12 +238,14 @@ class Backbone(nn.Module):
             x.append(world)  # (B, N_s + N_p, d)
             mask.append(torch.ones(B, world.shape[1], dtype=torch.bool, device=rgb.device))
         x, mask = torch.cat(x, 1), torch.cat(mask, 1)  # (B, Lp, d), (B, Lp)
-        kv = []
+        kv, n_img, words = [], x[0].shape[1], text_mask[..., None].to(rgb.dtype)
         for i, block in enumerate(self.layers):
+            if i == len(self.layers) - 1:
+                text = (x[:, n_img:n_img + ids.shape[1]] * words).sum(1) / words.sum(1).clamp(min=1)  # (B, d)
             last = out_rows is not None and i == len(self.layers) - 1
             x, kv_l = block(x, mask, out=(out_rows, world.shape[1] if world is not None else 0) if last else None)
             kv.append(kv_l)  # bidirectional over the prefix
-        return self.norm(x), kv, mask, feat
+        return self.norm(x), kv, mask, feat, text
 
 
 class WorldTokens(nn.Module):
@@ -400,6 +404,7 @@ class Prefix(NamedTuple):
     h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05; with out_rows (len(out_rows), N_p, d)
     img_feat: torch.Tensor  # (B, V, d, g, g) stem features
     state: torch.Tensor  # (B, S) normalised robot state
+    text: torch.Tensor  # (B, d) mean state of the words entering the last layer
 
 
 class Policy(nn.Module):
@@ -413,6 +418,10 @@ class Policy(nn.Module):
         self.world = WorldTokens(cfg) if cfg.has_world_tokens else None
         self.expert = ActionExpert(cfg)
         self.head = WorldHead(cfg) if cfg.has_head else None
+        # Grounding auxiliary (not in the paper; teaching scale, where nothing pretrained ties words to pixels):
+        # (object xyz, plate xyz) of the named task, read from the words; training only, like the head.
+        self.target_head = nn.Sequential(nn.RMSNorm(cfg.d_model), nn.Linear(cfg.d_model, 6)) \
+            if cfg.target_readout and not cfg.deployed else None
         for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
@@ -449,13 +458,13 @@ class Policy(nn.Module):
         saves a last-layer backward over the whole batch (10% of a `full` step, train.py --bench)."""
         ids, text_mask = (x.to(obs["rgb"].device) for x in self.tokenizer.encode(obs["instruction"]))
         world = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None
-        h, kv, mask, feat = self.backbone(obs["rgb"], ids, text_mask, world, out_rows)
+        h, kv, mask, feat, text = self.backbone(obs["rgb"], ids, text_mask, world, out_rows)
         n_vl = h.shape[1] - (0 if world is None else world.shape[1])
         h_s = h_p = None
         if world is not None:
             h_s, h_p = h[:, n_vl:].split([self.cfg.n_state_tokens, self.cfg.n_pred_tokens], 1)  # H^S, H^P
         state = (obs["state"] - self.state_mean) / self.state_std  # (B, S)
-        return Prefix(kv, mask, None if out_rows is not None else h[:, :n_vl], h_s, h_p, feat, state)
+        return Prefix(kv, mask, None if out_rows is not None else h[:, :n_vl], h_s, h_p, feat, state, text)
 
     def velocity(self, prefix, x_t, t):
         """v(x_t, t | prefix), normalised action units. x_t (B, H_a, A), t (B,) -> (B, H_a, A)."""
@@ -482,7 +491,10 @@ class Policy(nn.Module):
         if self.head is not None:
             with record_function("head"):
                 world = self.decode_world(prefix, batch, rows)
-        return {"v": v, "u": noise - actions, "world": world}
+        target = None
+        if self.target_head is not None:  # (B, 2, 3) metres; the layer outputs decimetres, unit-scale targets
+            target = self.target_head(prefix.text).unflatten(1, (2, 3)) / 10
+        return {"v": v, "u": noise - actions, "world": world, "target": target}
 
     def decode_world(self, prefix, obs, rows):
         """The World Representation Head on the samples `rows` of obs (training only); prefix: encode(obs) or
@@ -503,14 +515,16 @@ class Policy(nn.Module):
         return x * self.action_std + self.action_mean  # (B, H_a, A) raw units
 
     def deploy(self):
-        """A new eval-mode Policy without the World Representation Head; the world tokens stay in the prefix."""
+        """A new eval-mode Policy without the training-only heads; the world tokens stay in the prefix."""
         ref = next(self.parameters())
         policy = Policy(dataclasses.replace(self.cfg, deployed=True)).to(ref.device, ref.dtype)
-        policy.load_state_dict({k: v for k, v in self.state_dict().items() if not k.startswith("head.")})
+        policy.load_state_dict({k: v for k, v in self.state_dict().items()
+                                if not k.startswith(("head.", "target_head."))})
         return policy.eval()
 
     def param_counts(self):
-        parts = {"backbone": self.backbone, "world tokens": self.world, "expert": self.expert, "head": self.head}
+        parts = {"backbone": self.backbone, "world tokens": self.world, "expert": self.expert, "head": self.head,
+                 "target head": self.target_head}
         counts = {k: sum(p.numel() for p in m.parameters()) if m is not None else 0 for k, m in parts.items()}
         return {**counts, "total": sum(counts.values())}
 

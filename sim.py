@@ -1,8 +1,9 @@
 """The world the policy lives in: a MuJoCo tabletop pick-and-place scene.
 
 A floating parallel-jaw gripper, two graspable objects (a red cube, a blue cylinder) and two target plates
-(pink, green). One task, as the paper's Eggplant-to-Pink-Plate: the red cube onto the pink plate; the blue
-cylinder and the green plate are semantic distractors. The scene is built from MJCF primitives only.
+(pink, green). The instruction names the task: one of TASKS, "put the {object} on the {plate}"; with one task
+(the paper's Eggplant-to-Pink-Plate) the blue cylinder and the green plate are semantic distractors, with more
+the policy must read which object and plate are meant. The scene is built from MJCF primitives only.
 
 What lives here:
   PickPlaceEnv  gymnasium-style env (reset/step) with RGB-D from two cameras, a scripted expert and the seven
@@ -40,10 +41,11 @@ PLATES = {"pink plate": "0.95 0.45 0.7 1", "green plate": "0.2 0.75 0.3 1"}
 CONFOUNDERS = [("sphere", "0.02", "0.9 0.8 0.1 1"), ("box", "0.015 0.03 0.02", "0.6 0.3 0.8 1"),
                ("cylinder", "0.025 0.015", "0.95 0.55 0.1 1"), ("capsule", "0.015 0.015", "0.9 0.9 0.9 1"),
                ("box", "0.025 0.015 0.015", "0.1 0.7 0.7 1")]  # layout lures, one more per level
-# Teaching scale: one task. Grounding which object and plate the instruction names was what a from-scratch
-# policy could not learn in a 30-minute CPU run (a 4-task version: policies went for either object alike).
-TASK = ("red cube", "pink plate")  # (object body, plate body), as named in the MJCF
-DEMO_FORMAT = "pickplace-demo/3"  # stored in every demo file; a cache of another format is collected again
+# (object body, plate body) as named in the MJCF. A scene of n tasks draws one of TASKS[:n] per episode: the
+# first two ask "which object", all four also "which plate".
+TASKS = (("red cube", "pink plate"), ("blue cylinder", "pink plate"), ("red cube", "green plate"),
+         ("blue cylinder", "green plate"))
+DEMO_FORMAT = "pickplace-demo/4"  # stored in every demo file; a cache of another format is collected again
 PLATE_RADIUS, PLATE_HALF_H, OBJ_HALF = 0.05, 0.004, 0.02
 # Train-time layout region (x range, y range) in metres; the layout shift displaces the task out of it.
 OBJ_REGION = ((-0.14, 0.14), (-0.16, -0.04))
@@ -72,7 +74,9 @@ LANGUAGE_TEMPLATES = {  # level: templates (one drawn per episode); level 5 also
         "it is sunny today; please put the {obj} on the {plate}"],
     5: ["put the {obj} on the {plate}", "place the {obj} onto the {plate}", "could you move the {obj} to the {plate}?"]}
 DESCRIPTIONS = {"red cube": ["crimson block", "small red box", "red square block"],
-                "pink plate": ["rose dish", "pink dish", "pinkish round plate"]}
+                "blue cylinder": ["navy drum", "small blue can", "blue round block"],
+                "pink plate": ["rose dish", "pink dish", "pinkish round plate"],
+                "green plate": ["lime dish", "green dish", "greenish round plate"]}
 
 XML = """<mujoco model="pickplace">
   <option timestep="{dt}" integrator="implicitfast"/>
@@ -219,7 +223,7 @@ class RGBDRenderer:
         return rgb, depth, lut[np.minimum(segid, self.scene.ngeom)]
 
 class PickPlaceEnv:
-    """Pick the red cube, place it on the pink plate (TASK); the instruction names both.
+    """Pick the object the instruction names, place it on the plate it names (one of TASKS[:tasks] per episode).
 
     Action (4,) float, one per control step (10 Hz):
       [0:3] dx, dy, dz  gripper (tool centre point) displacement asked for this step, world frame, metres,
@@ -266,8 +270,10 @@ class PickPlaceEnv:
     out of view is drawn again, which trims the strongest camera and layout draws.
     """
 
-    def __init__(self, shift="standard", level=3, image_size=64, camera_jitter=False):
-        self.size, self.camera_jitter = int(image_size), camera_jitter
+    def __init__(self, shift="standard", level=3, image_size=64, camera_jitter=False, tasks=1):
+        if not (isinstance(tasks, int) and 1 <= tasks <= len(TASKS)):
+            raise ValueError(f"tasks must be an integer in 1..{len(TASKS)} (the scene's TASKS), got {tasks!r}")
+        self.size, self.camera_jitter, self.tasks = int(image_size), camera_jitter, TASKS[:tasks]
         self._configure(shift, level)
         self.model = mujoco.MjModel.from_xml_string(_scene_xml())
         self.data = mujoco.MjData(self.model)
@@ -297,10 +303,11 @@ class PickPlaceEnv:
         """options: {"shift": ..., "level": ...} to change them for this and later episodes."""
         options = options or {}
         self._configure(options.get("shift", self.shift), options.get("level", self.level))
-        # Three streams: the layout draws from rng, the shift from shift_rng, the training jitter from its own
-        # ([seed, 2] is collect's action noise), so a seed gives the same layout under every shift and the
-        # conditions compare episode by episode.
+        # Four streams: the layout draws from rng, the shift from shift_rng, the training jitter and the task from
+        # their own ([seed, 2] is collect's action noise), so a seed gives the same task and layout under every
+        # shift and the conditions compare episode by episode.
         self.shift_rng, jitter_rng = np.random.default_rng([seed or 0, 1]), np.random.default_rng([seed or 0, 3])
+        self.task = self.tasks[np.random.default_rng([seed or 0, 4]).integers(len(self.tasks))]
         for _ in range(100):                                             # until the task is in view: the same
             self.rng = np.random.default_rng(seed)                       # layout draws, new shift draws
             self._sample(jitter_rng)
@@ -311,7 +318,7 @@ class PickPlaceEnv:
         for _ in range(10):                                              # let objects settle on the table
             mujoco.mj_step(self.model, self.data)
         self.steps, self.phase, self.phase_steps, self.lifted = 0, "reach", 0, False
-        info = {"success": False, "instruction": self.instruction, "task": TASK, "shift": self.shift,
+        info = {"success": False, "instruction": self.instruction, "task": self.task, "shift": self.shift,
                 "level": self.level}
         return self._obs(), info
 
@@ -340,7 +347,7 @@ class PickPlaceEnv:
         if self.shift == "language":
             template = srng.choice(LANGUAGE_TEMPLATES[lvl])
             names = {k: srng.choice(v) for k, v in DESCRIPTIONS.items()} if lvl == 5 else {}
-        obj, plate = TASK
+        obj, plate = self.task
         self.instruction = template.format(obj=names.get(obj, obj), plate=names.get(plate, plate))
 
     def _agentview(self, jitter_rng, srng, lvl):
@@ -418,14 +425,14 @@ class PickPlaceEnv:
         if displaced:                                                    # beyond the training region by d
             d, (ox, oy), (px, py) = abs(_draw(srng, LAYOUT_SHIFT * lvl)), OBJ_REGION, PLATE_REGION
             band = lambda edge, out: (edge + out * d, edge + out * (d + 0.01))[::out]  # noqa: E731  1 cm wide
-            regions[TASK[0]] = {"left": (band(ox[0], -1), oy), "right": (band(ox[1], 1), oy),
+            regions[self.task[0]] = {"left": (band(ox[0], -1), oy), "right": (band(ox[1], 1), oy),
                                 "front": (ox, band(oy[0], -1)), "gap": (ox, band(oy[1], 1))}[srng.choice(
                                     ["left", "right", "front", "gap"])]
             if srng.random() < 0.5:                                      # the plate too, sideways
-                regions[TASK[1]] = (band(px[1], 1) if srng.random() < 0.5 else band(px[0], -1), py)
-        for name in (TASK[1], *[p for p in PLATES if p != TASK[1]]):
+                regions[self.task[1]] = (band(px[1], 1) if srng.random() < 0.5 else band(px[0], -1), py)
+        for name in (self.task[1], *[p for p in PLATES if p != self.task[1]]):
             self.model.body_pos[self.body[name]] = [*sample(regions[name], PLATE_RADIUS + 0.005), 0.0]
-        for name in (TASK[0], *[o for o in OBJECTS if o != TASK[0]]):
+        for name in (self.task[0], *[o for o in OBJECTS if o != self.task[0]]):
             self._set_free(self.body[name], sample(regions[name], 0.04), rng.uniform(-np.pi, np.pi))
         for i, b in enumerate(self.confounders):                         # lures draw from the shift's stream,
             if i < lures:                                                # so the layout stays the seed's
@@ -440,7 +447,7 @@ class PickPlaceEnv:
     def _task_visible(self, margin=3):
         """The task object's centre and the plate's rim project inside the agentview image."""
         K, viewmat = self.cameras()
-        obj, plate = (self.data.xpos[self.body[n]] for n in TASK)
+        obj, plate = (self.data.xpos[self.body[n]] for n in self.task)
         angle = np.linspace(0, 2 * np.pi, 8, endpoint=False)
         pts = np.vstack([obj, plate + PLATE_RADIUS * np.stack([np.cos(angle), np.sin(angle), 0 * angle], 1)])
         cam = pts @ viewmat[0, :3, :3].T + viewmat[0, :3, 3]
@@ -463,7 +470,7 @@ class PickPlaceEnv:
         for _ in range(self.n_substeps):
             mujoco.mj_step(self.model, d)
         self.steps += 1
-        self.lifted |= bool(d.xpos[self.body[TASK[0]], 2] - OBJ_HALF > 0.02)
+        self.lifted |= bool(d.xpos[self.body[self.task[0]], 2] - OBJ_HALF > 0.02)
         success = self.success()
         truncated = self.steps >= MAX_STEPS and not success
         info = {"success": success, **({"outcome": self.outcome()} if success or truncated else {})}
@@ -487,17 +494,17 @@ class PickPlaceEnv:
         return bool(xy_err < tol and low and np.linalg.norm(d.cvel[body_id, 3:]) < 0.05)
 
     def success(self):
-        obj = self.body[TASK[0]]
+        obj = self.body[self.task[0]]
         height_err = abs(self.data.xpos[obj, 2] - OBJ_HALF - 2 * PLATE_HALF_H)
-        return self._rests_on(obj, TASK[1]) and height_err < 0.01 and not self._touching_fingers(obj)
+        return self._rests_on(obj, self.task[1]) and height_err < 0.01 and not self._touching_fingers(obj)
 
     def outcome(self):
         """Where the objects ended (one of OUTCOMES)."""
-        obj = self.body[TASK[0]]
-        others = [self.body[o] for o in OBJECTS if o != TASK[0]] + self.confounders
+        obj = self.body[self.task[0]]
+        others = [self.body[o] for o in OBJECTS if o != self.task[0]] + self.confounders
         if self.success():
             return "success"
-        if any(self._rests_on(obj, p, PLATE_RADIUS) for p in PLATES if p != TASK[1]):
+        if any(self._rests_on(obj, p, PLATE_RADIUS) for p in PLATES if p != self.task[1]):
             return "wrong_plate"
         if any(self._rests_on(b, p, PLATE_RADIUS) for b in others for p in PLATES):
             return "wrong_object"
@@ -531,6 +538,7 @@ class PickPlaceEnv:
         if segmentation:
             obs["seg"] = rendered[3]
             obs["poses"] = np.concatenate([self.data.xpos, self.data.xquat], 1).astype(np.float32)  # (nbody, 7)
+            obs["target"] = self.data.xpos[[self.body[n] for n in self.task]].astype(np.float32)  # (2, 3)
         return obs
 
     # ---------------------------------------------------------------- scripted expert (privileged state)
@@ -538,8 +546,8 @@ class PickPlaceEnv:
         """Next expert action: reach above the object, descend, close, lift, carry, lower, release, retreat."""
         d = self.data
         tcp, gap = d.qpos[:3].copy(), d.qpos[3] + d.qpos[4]
-        obj = d.xpos[self.body[TASK[0]]].copy()
-        plate = d.xpos[self.body[TASK[1]]].copy()
+        obj = d.xpos[self.body[self.task[0]]].copy()
+        plate = d.xpos[self.body[self.task[1]]].copy()
         grip, self.phase_steps = -1.0, self.phase_steps + 1
         near = lambda goal, tol=0.006: np.linalg.norm(goal - tcp) < tol  # noqa: E731
         grasped = gap < 2 * OBJ_HALF + 0.004 and np.linalg.norm(obj - tcp) < 0.03
@@ -605,18 +613,21 @@ def corrupt(rgb, depth, kind, strength, angle, rng):
 
 # -------------------------------------------------------------------- demos with exact supervision targets
 def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_noise=0.004, camera_jitter=True,
-            verbose=True):
+            tasks=1, verbose=True):
     """Run the expert (executing its action plus Gaussian noise, storing the clean action, DART style) and cache
     one npz per successful episode under out_dir. Returns the list of episode files. Seeds seed, seed+1, ...
     camera_jitter: the agentview jitters by CAMERA_JITTER between episodes (False: LIBERO's fixed camera).
+    tasks: each episode draws its task from TASKS[:tasks].
 
     Per step t (T steps): rgb (T,V,H,W,3) uint8, depth (T,V,H,W) float32 m, valid (T,V,H,W) bool, seg (T,V,H,W)
     int16 body id (-1 none), K (T,V,3,3), viewmat (T,V,4,4), state (T,4), action (T,4), poses (T,nbody,7)
-    world pos + quat wxyz of every body; instruction str. Failed expert episodes are skipped (and counted).
+    world pos + quat wxyz of every body, target (T,2,3) world positions of the named object and plate (metres);
+    instruction str. Failed expert episodes are skipped (and counted).
     """
     os.makedirs(out_dir, exist_ok=True)
-    env = PickPlaceEnv("standard", image_size=image_size, camera_jitter=camera_jitter)
-    files, failed, t0, fmt = [], 0, time.time(), f"{DEMO_FORMAT} camera_jitter={int(camera_jitter)}"
+    env = PickPlaceEnv("standard", image_size=image_size, camera_jitter=camera_jitter, tasks=tasks)
+    files, failed, t0 = [], 0, time.time()
+    fmt = f"{DEMO_FORMAT} camera_jitter={int(camera_jitter)} tasks={tasks}"
     for ep in range(n_episodes):
         path = os.path.join(out_dir, f"ep_{seed + ep:06d}.npz")
         if os.path.exists(path) and _demo_format(path) == fmt:

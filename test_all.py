@@ -142,13 +142,15 @@ def test_demo_cache_of_another_format_is_collected_again(tmp_path):
     np.savez(path, **{k: v for k, v in fresh.items() if k != "format"})  # a cache from before DEMO_FORMAT
     assert "format" not in np.load(path).files
     sim.collect(1, seed=7, out_dir=str(tmp_path), verbose=False)
-    assert str(np.load(path)["format"]) == f"{sim.DEMO_FORMAT} camera_jitter=1"  # collected again, same episode
+    assert str(np.load(path)["format"]) == f"{sim.DEMO_FORMAT} camera_jitter=1 tasks=1"  # collected again, same ep.
     stamp = os.stat(path).st_mtime_ns
     sim.collect(1, seed=7, out_dir=str(tmp_path), verbose=False)
     assert os.stat(path).st_mtime_ns == stamp                            # a current cache is reused
     np.testing.assert_array_equal(np.load(path)["action"], fresh["action"])
     sim.collect(1, seed=7, out_dir=str(tmp_path), camera_jitter=False, verbose=False)
-    assert str(np.load(path)["format"]) == f"{sim.DEMO_FORMAT} camera_jitter=0"  # another camera: collected again
+    assert str(np.load(path)["format"]) == f"{sim.DEMO_FORMAT} camera_jitter=0 tasks=1"  # another camera: again
+    sim.collect(1, seed=7, out_dir=str(tmp_path), tasks=2, verbose=False)
+    assert str(np.load(path)["format"]) == f"{sim.DEMO_FORMAT} camera_jitter=1 tasks=2"  # another task set: again
 
 
 def test_training_camera_jitter_moves_the_agentview_only():
@@ -207,9 +209,9 @@ def test_layout_displacement_grows_with_level_and_stays_reachable():
         out = []
         for s in range(2_000_000, 2_000_016):
             env.reset(seed=s, options={"shift": "layout", "level": level})
-            for name in sim.TASK:
+            for name in sim.TASKS[0]:
                 assert np.all(np.abs(env.data.xpos[env.model.body(name).id, :2]) < 0.28)  # inside the workspace
-            x, y = env.data.xpos[env.model.body(sim.TASK[0]).id, :2]
+            x, y = env.data.xpos[env.model.body(sim.TASKS[0][0]).id, :2]
             out.append(max(x0 - x, x - x1, y0 - y, y - y1, 0.0))
         beyond[level] = max(out)
     assert 0.005 < beyond[1] < 0.025 and beyond[5] > 0.05
@@ -219,8 +221,8 @@ def test_instructions_fit_the_tokenizer_and_level_5_renames():
     limit, train_words = model.ModelConfig().max_text_len, set(model.Tokenizer.words(sim.TRAIN_TEMPLATE))
     for level, templates in sim.LANGUAGE_TEMPLATES.items():
         for t in templates:
-            for obj in [sim.TASK[0], *sim.DESCRIPTIONS[sim.TASK[0]]]:
-                for plate in [sim.TASK[1], *sim.DESCRIPTIONS[sim.TASK[1]]]:
+            for obj in [sim.TASKS[0][0], *sim.DESCRIPTIONS[sim.TASKS[0][0]]]:
+                for plate in [sim.TASKS[0][1], *sim.DESCRIPTIONS[sim.TASKS[0][1]]]:
                     words = model.Tokenizer.words(t.format(obj=obj, plate=plate))
                     assert len(words) <= limit, (level, t)
     for names in sim.DESCRIPTIONS.values():
@@ -256,6 +258,29 @@ def test_task_and_outcome_are_read_from_where_objects_ended():
     for _ in range(sim.MAX_STEPS):
         _, _, terminated, truncated, info = env.step(np.zeros(4))
     assert truncated and not terminated and info["outcome"] == "timeout"
+
+
+def test_tasks_are_drawn_per_episode_and_named_by_the_instruction(tmp_path):
+    """A scene of n tasks draws one of TASKS[:n] per episode from its own stream: a seed keeps its task under
+    every shift; the instruction, the expert, success and the stored target all follow the drawn task."""
+    env = sim.PickPlaceEnv(tasks=4)
+    drawn = [env.reset(seed=s)[1]["task"] for s in range(40)]
+    assert set(drawn) == set(sim.TASKS)
+    assert [sim.PickPlaceEnv("camera", tasks=4).reset(seed=s)[1]["task"] for s in range(40)] == drawn
+    assert {sim.PickPlaceEnv(tasks=2).reset(seed=s)[1]["task"] for s in range(20)} == set(sim.TASKS[:2])
+    for seed in range(8):
+        _, info = env.reset(seed=seed)
+        obj, plate = info["task"]
+        assert info["instruction"] == f"put the {obj} on the {plate}"
+        assert run_expert(env, seed) and env.outcome() == "success"
+    files = sim.collect(4, seed=0, out_dir=str(tmp_path), tasks=4, verbose=False)
+    for f, ep in zip(files, sim.load_demos(files)):
+        env.reset(seed=int(f[-10:-4]))
+        ids = [env.model.body(n).id for n in env.task]
+        assert ep["target"].shape == (len(ep["state"]), 2, 3)
+        assert np.allclose(ep["target"], ep["poses"][:, ids, :3])    # the named object's and plate's positions
+    with pytest.raises(ValueError, match="tasks must be an integer in 1..4"):
+        sim.PickPlaceEnv(tasks=5)
 
 
 def test_sim_bad_input():
@@ -1128,6 +1153,28 @@ def test_deploy_drops_head_and_keeps_actions(variant):
     assert torch.equal(rebuilt.sample_actions(obs, noise), deployed.sample_actions(obs, noise))
 
 
+def test_target_readout_reads_the_words_and_is_dropped_at_deployment():
+    """The grounding auxiliary: positions (B, 2, 3) read from the words' states; its loss trains the backbone's
+    words and stem; deploy() drops it and the actions stay the same."""
+    cfg = dataclasses.replace(tiny_cfg("pi05"), target_readout=True)
+    policy, obs = make_policy(cfg), make_batch(cfg)
+    out = policy(dict(obs))
+    assert out["target"].shape == (2, 2, 3)
+    target = torch.rand(2, 2, 3) * 0.2
+    loss, terms = losses.total_loss(out, {"target": target}, losses.LossWeights(target=2.0))
+    assert abs(terms["target"] - float(((out["target"].detach() - target) * 10).pow(2).mean())) < 1e-5
+    assert abs(float(loss.detach()) - terms["act"] - 2.0 * terms["target"]) < 1e-4
+    policy.zero_grad()
+    ((out["target"] - target) ** 2).sum().backward()
+    assert policy.backbone.text_emb.weight.grad.abs().sum() > 0 and policy.backbone.stem[0].weight.grad.abs().sum() > 0
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.expert.parameters())
+    deployed = policy.deploy()
+    assert deployed.target_head is None and not any("target_head" in k for k in deployed.state_dict())
+    assert deployed(dict(obs))["target"] is None
+    noise = torch.randn(2, cfg.chunk, cfg.action_dim)
+    assert torch.equal(policy.eval().sample_actions(obs, noise), deployed.sample_actions(obs, noise))
+
+
 def test_unprojection_inverts_pinhole_projection():
     gen = torch.Generator().manual_seed(1)
     B, V, h, w, size = 2, 2, 8, 8, 64
@@ -1466,6 +1513,10 @@ def test_run_label_names_what_a_run_changed_of_the_recipe():
     assert train.run_label(dataclasses.replace(pi05, render_batch=1), pi05_cfg, w) == "pi05"  # settings it never reads
     tokens_cfg = model.ModelConfig(variant="tokens", vocab=VOCAB, camera_frame_rays=True)
     assert train.run_label(dataclasses.replace(cfg, variant="tokens"), tokens_cfg, w) == "tokens (camera_frame_rays=True)"
+    ground = model.ModelConfig(variant="pi05", vocab=VOCAB, target_readout=True)
+    assert train.run_label(dataclasses.replace(pi05, tasks=4), ground, dataclasses.replace(w, target=0.5)) == \
+        "pi05 lambda_target=0.5 (target_readout=True, tasks=4)"
+    assert train.run_label(pi05, pi05_cfg, dataclasses.replace(w, target=0.5)) == "pi05"  # no readout: unread
 
 
 def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
@@ -1477,8 +1528,21 @@ def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
     eps = report["episodes"]
     assert len(eps) == 2 * len(sim.SHIFTS) and report["rates"]["overall"]["episodes"] == 14  # shifts only
     assert [e["level"] for e in eps if e["shift"] == "camera"] == [1, 2]   # episode i at level 1 + i % 5
-    assert all(e["task"] == list(sim.TASK) and e["outcome"] in sim.OUTCOMES for e in eps)
+    assert all(e["task"] == list(sim.TASKS[0]) and e["outcome"] in sim.OUTCOMES for e in eps)
     assert all(os.path.getsize(tmp_path / f"{s}_{evaluate.EVAL_SEED}.mp4") > 0 for s in sim.SHIFTS)
+
+
+def test_a_multi_task_run_reads_its_targets_and_is_evaluated_on_its_tasks(tmp_path, capsys):
+    data, out = str(tmp_path / "demos"), str(tmp_path / "run")
+    train.main(tiny_args(data, out, "--variant", "pi05", "--tasks", "2", "--target-readout", "--episodes", "4",
+                         "--eval-episodes", "0"))
+    assert " target " in capsys.readouterr().out                        # the grounding term is in the log line
+    rc = evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--episodes", "6", "--videos", "0",
+                        "--out", str(tmp_path / "eval")])
+    report = json.load(open(tmp_path / "eval" / "report.json"))
+    assert rc == 0 and report["tasks"] == 2 and {tuple(e["task"]) for e in report["episodes"]} == set(sim.TASKS[:2])
+    printed = capsys.readouterr().out
+    assert all(f"| {' -> '.join(t)} | " in printed for t in sim.TASKS[:2])  # each task's outcome shares
 
 
 def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run):

@@ -40,6 +40,7 @@ class TrainConfig:
     data_seed: int = 0           # first demo seed; evaluation uses 1,000,000+ (test) and 2,000,000+ (validation)
     data_dir: str = ""           # demo cache (git-ignored); default data/demos, data/demos_fixed without jitter
     camera_jitter: bool = True   # agentview jittered in the demos (sim.CAMERA_JITTER); off: LIBERO's fixed camera
+    tasks: int = 1               # the scene's tasks, sim.TASKS[:tasks], one drawn per episode (evaluation too)
     steps: int = 6000            # optimiser steps
     batch_size: int = 32         # samples per optimiser step
     lr: float = 1e-3             # AdamW peak learning rate, linear warmup then cosine decay to a tenth
@@ -62,9 +63,10 @@ class TrainConfig:
     def __post_init__(self):
         if self.variant not in model.VARIANTS:
             raise ValueError(f"variant must be one of {', '.join(model.VARIANTS)}, got {self.variant!r}")
-        for name, lo, hi in (("episodes", 1, None), ("data_seed", 0, None), ("steps", 1, None),
-                             ("batch_size", 1, None), ("warmup", 0, None), ("weight_decay", 0, None),
-                             ("ema", 0, 1), ("shift_pad", 0, None), ("render_batch", 1, self.batch_size),
+        for name, lo, hi in (("episodes", 1, None), ("data_seed", 0, None), ("tasks", 1, len(sim.TASKS)),
+                             ("steps", 1, None), ("batch_size", 1, None), ("warmup", 0, None),
+                             ("weight_decay", 0, None), ("ema", 0, 1), ("shift_pad", 0, None),
+                             ("render_batch", 1, self.batch_size),
                              ("render_horizons", 1, None), ("render_views", 1, None), ("render_size", 1, None),
                              ("seed", 0, None), ("eval_episodes", 0, None), ("ckpt_every", 1, None),
                              ("log_every", 0, None)):
@@ -86,9 +88,13 @@ HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "
 TOKENS_ONLY = ("camera_frame_rays", "n_state_tokens", "n_pred_tokens", "horizons")
 
 
-def demo_dir(cfg):
-    """The demo cache of this run: one folder per camera setting, so runs that differ in it never share demos."""
-    return cfg.data_dir or ("data/demos" if cfg.camera_jitter else "data/demos_fixed")
+def collect_demos(cfg, episodes=None, verbose=False):
+    """The run's demo files, collected if missing. The cache has one folder per camera setting and task set, so
+    runs that differ in them never share demos."""
+    out_dir = cfg.data_dir or ("data/demos" + ("" if cfg.camera_jitter else "_fixed")
+                               + ("" if cfg.tasks == 1 else f"_{cfg.tasks}tasks"))
+    return sim.collect(episodes or cfg.episodes, seed=cfg.data_seed, out_dir=out_dir,
+                       camera_jitter=cfg.camera_jitter, tasks=cfg.tasks, verbose=verbose)
 
 
 def check_together(cfg, mcfg):
@@ -109,7 +115,7 @@ def run_label(cfg, mcfg, weights):
     evaluation reports are grouped by it."""
     w0, off = losses.LossWeights(), []
     for name, value in asdict(weights).items():
-        if value != getattr(w0, name) and mcfg.has_head:
+        if value != getattr(w0, name) and (mcfg.target_readout if name == "target" else mcfg.has_head):
             off.append(f"no-{name}" if value == 0 else f"lambda_{name}={value}")
     unused = {*NOT_RECIPE, "vocab", "variant", *(() if mcfg.has_head else HEAD_ONLY),
               *(() if mcfg.has_world_tokens else TOKENS_ONLY)}                # settings this variant never reads
@@ -152,7 +158,8 @@ class Demos:
             K[keep:, :, :2, 2] -= offset
         return {"rgb": rgb, "state": torch.from_numpy(A["state"][idx]),
                 "instruction": [self.instructions[i] for i in idx],
-                "K": K, "viewmat": torch.from_numpy(A["viewmat"][idx]), "actions": torch.from_numpy(A["action"][steps])}
+                "K": K, "viewmat": torch.from_numpy(A["viewmat"][idx]), "actions": torch.from_numpy(A["action"][steps]),
+                "target": torch.from_numpy(A["target"][idx])}
 
     def images(self, idx, views, size):
         """Targets of views (Vr,) at render size, flattened to M*Vr images: rgb (M*Vr,3,S,S), depth and valid
@@ -204,6 +211,7 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
         if core.cfg.has_head:
             targets = to_device(demos.world_targets(idx[:keep], rng, cfg, core.cfg.has_future), device)
             world_index = torch.arange(keep, device=device)
+        targets["target"] = batch["target"]
     out = policy(batch, world_index=world_index)
     with record_function("losses"):
         loss, terms = losses.total_loss(out, targets, weights)
@@ -229,8 +237,7 @@ def clip_gradients(policy, max_norm):
 
 def bench_setup(cfg, variants):
     """Up to 40 cached demos and, per variant, a fresh policy with its optimiser (for --bench and --profile)."""
-    files = sim.collect(min(cfg.episodes, 40), seed=cfg.data_seed, out_dir=demo_dir(cfg),
-                        camera_jitter=cfg.camera_jitter, verbose=False)
+    files = collect_demos(cfg, min(cfg.episodes, 40))
     vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
     cfgs = {v: model.ModelConfig(variant=v, vocab=vocab) for v in variants}
     demos = Demos(files, cfgs[variants[0]].chunk, cfgs[variants[0]].horizons, cfgs[variants[0]].field_size)
@@ -273,8 +280,7 @@ def gradient_norms(ckpt_path, batches=20):
     ckpt = model.load_checkpoint(ckpt_path)
     cfg, weights = TrainConfig(**ckpt["train_config"]), losses.LossWeights(**ckpt["loss_weights"])
     policy = model.Policy.from_checkpoint(ckpt, weights="model").train()
-    files = sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=demo_dir(cfg), camera_jitter=cfg.camera_jitter,
-                        verbose=False)
+    files = collect_demos(cfg)
     demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
     named = list(policy.named_parameters())
     group = [next(g for g, prefix in GROUPS if n.startswith(prefix)) for n, _ in named]
@@ -395,8 +401,7 @@ def train(cfg, weights, model_fields=None, resume=False):
                          f"least render_batch {cfg.render_batch} samples")
     torch.manual_seed(cfg.seed + 100_003 * rank)                         # ranks draw different flow noise
     rng = np.random.default_rng(cfg.seed if world == 1 else [cfg.seed, rank])  # and different batches
-    collect = lambda: sim.collect(cfg.episodes, seed=cfg.data_seed, out_dir=demo_dir(cfg),  # noqa: E731
-                                  camera_jitter=cfg.camera_jitter, verbose=rank == 0)
+    collect = lambda: collect_demos(cfg, verbose=rank == 0)  # noqa: E731
     if rank == 0:                                                        # one writer for the demo cache
         files = collect()
     if world > 1:
