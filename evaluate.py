@@ -418,6 +418,35 @@ def feature_change(policy, shifts=("camera", "light", "background"), episodes=20
     return {shift: tuple(change(f, b) for f, b in zip(features(shift), base)) for shift in shifts}
 
 
+def instruction_swap(policy, tasks, episodes=20, seed=VAL_SEED):
+    """The swap test of grounding, on the first frame of validation seeds: the first action chunk under each
+    task's instruction, same layout and flow noise. Per instruction: the share of chunks whose gripper path
+    (summed xy displacement) heads closer to the named object than to the other one, how far the words move
+    that path (mean over the other instructions, cm), and how far a second noise draw moves it (cm)."""
+    names, policy = sim.TASKS[:tasks], policy.eval()
+    env = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks)
+    heads, words, noise = (np.zeros((episodes, len(names))) for _ in range(3))
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        given = [{**obs, "instruction": sim.TRAIN_TEMPLATE.format(obj=o, plate=p)} for o, p in names]
+        gen = torch.Generator().manual_seed(seed + i)
+        eps = torch.randn(2, policy.cfg.chunk, policy.cfg.action_dim, generator=gen)
+        with torch.no_grad():
+            path = policy.sample_actions(obs_to_batch(given + given, "cpu"),
+                                         eps.repeat_interleave(len(names), 0))[:, :, :2].sum(1).numpy()
+        path, again = path[:len(names)], path[len(names):]             # (T, 2) each, metres
+        to = {o: env.data.xpos[env.body[o], :2] - obs["state"][:2] for o in sim.OBJECTS}
+        cos = lambda a, b: a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-9)  # noqa: E731
+        for t, (obj, _) in enumerate(names):
+            other = next(o for o in sim.OBJECTS if o != obj)
+            heads[i, t] = cos(path[t], to[obj]) > cos(path[t], to[other])
+            words[i, t] = np.mean([np.linalg.norm(path[t] - path[u]) for u in range(len(names)) if u != t]) * 100
+            noise[i, t] = np.linalg.norm(path[t] - again[t]) * 100
+    return [{"instruction names": " -> ".join(n), "heads to the named object %": 100 * heads[:, t].mean(),
+             "moved by the words (cm)": words[:, t].mean(), "moved by the noise (cm)": noise[:, t].mean()}
+            for t, n in enumerate(names)]
+
+
 def markdown(rows):
     """A list of dicts -> a markdown table, one column per key seen (blank where a row lacks it), floats to 3
     significant digits."""
@@ -521,6 +550,8 @@ def main(argv=None):
     if args.probe:
         print(markdown([{"shift": k, "stem change": a, "backbone change": b}
                         for k, (a, b) in feature_change(policy).items()]))
+        if ckpt["train_config"]["tasks"] > 1:
+            print(markdown(instruction_swap(policy, ckpt["train_config"]["tasks"])))
         return 0
     if args.latency:
         latency(policy, args.pi05_ckpt)

@@ -1545,6 +1545,38 @@ def test_a_multi_task_run_reads_its_targets_and_is_evaluated_on_its_tasks(tmp_pa
     assert all(f"| {' -> '.join(t)} | " in printed for t in sim.TASKS[:2])  # each task's outcome shares
 
 
+class HeadsFor:
+    """A stand-in policy for the swap test: its chunk heads for the object the words name (blind: always the red
+    cube), read from its own copy of the episode, plus a little of the flow noise."""
+
+    def __init__(self, tasks, blind=False):
+        self.cfg, self.blind = model.ModelConfig(image_size=64, chunk=4), blind
+        self.env, self.calls = sim.PickPlaceEnv(tasks=tasks), 0
+
+    def eval(self):
+        return self
+
+    def sample_actions(self, batch, noise):
+        self.env.reset(seed=evaluate.VAL_SEED + self.calls)
+        self.calls += 1
+        out = noise * 0.001
+        for b, text in enumerate(batch["instruction"]):
+            obj = "red cube" if self.blind or "red" in text else "blue cylinder"
+            to = self.env.data.xpos[self.env.body[obj], :2] - batch["state"][b, :2].numpy()
+            out[b, :, :2] += torch.from_numpy(to) / 4
+        return out
+
+
+def test_instruction_swap_tells_a_grounded_policy_from_a_word_blind_one():
+    grounded = evaluate.instruction_swap(HeadsFor(4), 4, episodes=6)
+    assert [r["instruction names"] for r in grounded] == [" -> ".join(t) for t in sim.TASKS]
+    assert all(r["heads to the named object %"] == 100 for r in grounded)
+    assert all(r["moved by the words (cm)"] > 5 * r["moved by the noise (cm)"] for r in grounded)
+    blind = evaluate.instruction_swap(HeadsFor(2, blind=True), 2, episodes=6)
+    assert blind[0]["heads to the named object %"] == 100 and blind[1]["heads to the named object %"] == 0
+    assert all(r["moved by the words (cm)"] == 0 < r["moved by the noise (cm)"] for r in blind)
+
+
 def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run):
     """The same per-episode seeds, levels and flow noise whether episodes are stepped together or one by one: the
     untrained policy's actions differ with the noise, so where each episode's gripper ended tells them apart."""
