@@ -38,7 +38,7 @@ class TrainConfig:
     variant: str = "full"        # model variant, the ablation row: pi05, tokens, current, uncoupled, coupled, full
     episodes: int = 200          # expert demos (seeds data_seed ..)
     data_seed: int = 0           # first demo seed; evaluation uses 1,000,000+ (test) and 2,000,000+ (validation)
-    data_dir: str = ""           # demo cache (git-ignored); default data/demos, data/demos_fixed without jitter
+    data_dir: str = ""           # demo cache (git-ignored); default data/demos[_fixed][_<n>tasks], see collect_demos
     camera_jitter: bool = True   # agentview jittered in the demos (sim.CAMERA_JITTER); off: LIBERO's fixed camera
     tasks: int = 1               # the scene's tasks, sim.TASKS[:tasks], one drawn per episode (evaluation too)
     steps: int = 6000            # optimiser steps
