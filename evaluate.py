@@ -400,17 +400,18 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, data_dir="data/wor
     return rows
 
 
-def feature_change(policy, shifts=("camera", "light", "background"), episodes=20, seed=VAL_SEED):
+def feature_change(policy, shifts=("camera", "light", "background"), episodes=20, seed=VAL_SEED, tasks=1):
     """How far a shift moves the policy's features: the relative change |f(shifted) - f(standard)| / |f(standard)|
     of the stem's output and of the backbone's output (image and word tokens) on the first frame of the same
     validation seeds (same layout), levels 1-5 in turn, averaged over episodes. Returns {shift: (stem, backbone)}."""
-    env, policy = sim.PickPlaceEnv(image_size=policy.cfg.image_size), policy.eval()
+    env, policy = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval()
+    device = next(policy.parameters()).device
 
     def features(shift):
         obs = [env.reset(seed=seed + i, options={"shift": shift, "level": LEVELS[i % len(LEVELS)]})[0]
                for i in range(episodes)]
         with torch.no_grad():
-            prefix = policy.encode(obs_to_batch(obs, "cpu"))
+            prefix = policy.encode(obs_to_batch(obs, device))
         return prefix.img_feat.flatten(1), prefix.h_vl.flatten(1)      # (E, V*d*g*g), (E, L*d)
 
     base = features("standard")
@@ -421,9 +422,10 @@ def feature_change(policy, shifts=("camera", "light", "background"), episodes=20
 def instruction_swap(policy, tasks, episodes=20, seed=VAL_SEED):
     """The swap test of grounding, on the first frame of validation seeds: the first action chunk under each
     task's instruction, same layout and flow noise. Per instruction: the share of chunks whose gripper path
-    (summed xy displacement) heads closer to the named object than to the other one, how far the words move
-    that path (mean over the other instructions, cm), and how far a second noise draw moves it (cm)."""
-    names, policy = sim.TASKS[:tasks], policy.eval()
+    (summed xy displacement) points more toward the named object than toward the other one (by angle), how
+    far the path moves when the instruction names the other object instead (same plate, cm), and how far a
+    second noise draw moves it (cm). A policy that ignores the words: 0 cm by the words, about half pointing."""
+    names, policy, device = sim.TASKS[:tasks], policy.eval(), next(policy.parameters()).device
     env = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks)
     heads, words, noise = (np.zeros((episodes, len(names))) for _ in range(3))
     for i in range(episodes):
@@ -432,19 +434,19 @@ def instruction_swap(policy, tasks, episodes=20, seed=VAL_SEED):
         gen = torch.Generator().manual_seed(seed + i)
         eps = torch.randn(2, policy.cfg.chunk, policy.cfg.action_dim, generator=gen)
         with torch.no_grad():
-            path = policy.sample_actions(obs_to_batch(given + given, "cpu"),
-                                         eps.repeat_interleave(len(names), 0))[:, :, :2].sum(1).numpy()
+            path = policy.sample_actions(obs_to_batch(given + given, device),
+                                         eps.repeat_interleave(len(names), 0).to(device))[:, :, :2].sum(1).cpu().numpy()
         path, again = path[:len(names)], path[len(names):]             # (T, 2) each, metres
         to = {o: env.data.xpos[env.body[o], :2] - obs["state"][:2] for o in sim.OBJECTS}
         cos = lambda a, b: a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-9)  # noqa: E731
-        for t, (obj, _) in enumerate(names):
+        for t, (obj, plate) in enumerate(names):
             other = next(o for o in sim.OBJECTS if o != obj)
             heads[i, t] = cos(path[t], to[obj]) > cos(path[t], to[other])
-            words[i, t] = np.mean([np.linalg.norm(path[t] - path[u]) for u in range(len(names)) if u != t]) * 100
+            words[i, t] = np.linalg.norm(path[t] - path[names.index((other, plate))]) * 100
             noise[i, t] = np.linalg.norm(path[t] - again[t]) * 100
-    return [{"instruction names": " -> ".join(n), "heads to the named object %": 100 * heads[:, t].mean(),
-             "moved by the words (cm)": words[:, t].mean(), "moved by the noise (cm)": noise[:, t].mean()}
-            for t, n in enumerate(names)]
+    return [{"instruction names": " -> ".join(n), "points to the named object %": 100 * heads[:, t].mean(),
+             "moved by naming the other object (cm)": words[:, t].mean(),
+             "moved by the noise (cm)": noise[:, t].mean()} for t, n in enumerate(names)]
 
 
 def markdown(rows):
@@ -528,6 +530,8 @@ def main(argv=None):
     tag = f"eval_{args.shift}" + (f"_l{args.level}" if args.level else "")
     if args.expert and (args.visualize or args.latency):
         p.error("--expert evaluates the scripted expert; --visualize and --latency need a checkpoint")
+    if args.tasks != 1 and not args.expert:
+        p.error("--tasks sets the expert's scene; a checkpoint is evaluated on the tasks it was trained on")
     if args.expert:
         out = args.out or os.path.join("runs", "expert", tag)
         report = evaluate(None, shifts, args.episodes, args.seed, levels, 1, out, args.videos, args.batch,
@@ -546,12 +550,12 @@ def main(argv=None):
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    policy = policy.deploy().to(args.device)
+    policy, tasks = policy.deploy().to(args.device), ckpt["train_config"]["tasks"]
     if args.probe:
         print(markdown([{"shift": k, "stem change": a, "backbone change": b}
-                        for k, (a, b) in feature_change(policy).items()]))
-        if ckpt["train_config"]["tasks"] > 1:
-            print(markdown(instruction_swap(policy, ckpt["train_config"]["tasks"])))
+                        for k, (a, b) in feature_change(policy, tasks=tasks).items()]))
+        if tasks > 1:
+            print(markdown(instruction_swap(policy, tasks)))
         return 0
     if args.latency:
         latency(policy, args.pi05_ckpt)
@@ -562,7 +566,7 @@ def main(argv=None):
         meta["run"] += " (nominal camera)"
     t0 = time.perf_counter()
     report = evaluate(policy, shifts, args.episodes, args.seed, levels, args.exec_steps, out, args.videos,
-                      args.batch, meta=meta, nominal_camera=args.nominal_camera, tasks=ckpt["train_config"]["tasks"])
+                      args.batch, meta=meta, nominal_camera=args.nominal_camera, tasks=tasks)
     print_table(report)
     print(f"report: {os.path.join(out, 'report.json')} ({len(report['episodes'])} episodes in "
           f"{time.perf_counter() - t0:.0f} s, {args.batch} at a time)")

@@ -146,6 +146,12 @@ def action_loss(out):
     return F.mse_loss(out["v"], out["u"])
 
 
+def target_loss(out, target):
+    """L_target (not in the paper): squared error of the read-out positions of the named object and plate
+    against target (B, 2, 3), in decimetres, so that the term starts near 1 like L_act."""
+    return ((out["target"] - target) * 10).pow(2).mean()
+
+
 def total_loss(out, targets, w):
     """L = L_act + lambda_cur L_cur + lambda_fut L_fut (eq:joint_objective). out: the policy's forward dict;
     targets: {"cur": ..., "fut": ...} for the samples the head decoded ({} without a head), and "target"
@@ -153,8 +159,8 @@ def total_loss(out, targets, w):
     Returns the loss and a dict of float terms for the log ("act", "cur_rgb", ..., "fut_flow", ...)."""
     loss = action_loss(out)
     log = {"act": loss}
-    if out.get("target") is not None:                                    # squared error in decimetres
-        log["target"] = ((out["target"] - targets["target"]) * 10).pow(2).mean()
+    if out.get("target") is not None:
+        log["target"] = target_loss(out, targets["target"])
         loss = loss + w.target * log["target"]
     world = out["world"]
     if world is not None and "cur" in targets:

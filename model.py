@@ -73,7 +73,9 @@ class ModelConfig:
                          (up * grid == self.field_size and up & (up - 1) == 0,
                           "field_size must be sqrt(n_state_tokens) times a power of 2"),
                          (self.image_size % 2 ** self.stem_layers == 0, "image_size must divide by 2**stem_layers"),
-                         (self.vocab[:2] == (PAD, UNK), "vocab must start with (pad, unk)")):
+                         (self.vocab[:2] == (PAD, UNK), "vocab must start with (pad, unk)"),
+                         (self.n_layers >= 2 or not self.target_readout,
+                          "target_readout needs n_layers >= 2 (it reads the words after they saw the image)")):
             if not ok:
                 raise ValueError(rule)
         for f in dataclasses.fields(self):
@@ -233,19 +235,20 @@ class Backbone(nn.Module):
         feat = self.stem(pix).unflatten(0, (B, V))  # (B, V, d, g, g)
         img = self.stem_norm(feat.flatten(3).transpose(2, 3)) + self.img_pos + self.view_emb[:V, None]  # (B,V,g*g,d)
         x = [img.flatten(1, 2), self.text_emb(ids) + self.text_pos]  # (B, V*g*g, d), (B, L, d)
+        words = slice(x[0].shape[1], x[0].shape[1] + ids.shape[1])  # where the word tokens sit in the prefix
         mask = [torch.ones(B, x[0].shape[1], dtype=torch.bool, device=rgb.device), text_mask]
         if world is not None:
             x.append(world)  # (B, N_s + N_p, d)
             mask.append(torch.ones(B, world.shape[1], dtype=torch.bool, device=rgb.device))
         x, mask = torch.cat(x, 1), torch.cat(mask, 1)  # (B, Lp, d), (B, Lp)
-        kv, n_img, words = [], x[0].shape[1], text_mask[..., None].to(rgb.dtype)
-        for i, block in enumerate(self.layers):
-            if i == len(self.layers) - 1:
-                text = (x[:, n_img:n_img + ids.shape[1]] * words).sum(1) / words.sum(1).clamp(min=1)  # (B, d)
-            last = out_rows is not None and i == len(self.layers) - 1
-            x, kv_l = block(x, mask, out=(out_rows, world.shape[1] if world is not None else 0) if last else None)
+        kv, real = [], text_mask[..., None].to(rgb.dtype)  # (B, L, 1)
+        for i, block in enumerate(self.layers[:-1]):
+            x, kv_l = block(x, mask)
             kv.append(kv_l)  # bidirectional over the prefix
-        return self.norm(x), kv, mask, feat, text
+        text = (x[:, words] * real).sum(1) / real.sum(1).clamp(min=1)  # (B, d) the words entering the last layer
+        out = (out_rows, world.shape[1] if world is not None else 0) if out_rows is not None else None
+        x, kv_l = self.layers[-1](x, mask, out=out)
+        return self.norm(x), kv + [kv_l], mask, feat, text
 
 
 class WorldTokens(nn.Module):
@@ -543,7 +546,7 @@ class Policy(nn.Module):
         return policy
 
 
-CKPT_FORMAT = "gaussiandream-pp-teaching/2"
+CKPT_FORMAT = "gaussiandream-pp-teaching/3"
 
 
 def load_checkpoint(path, map_location="cpu"):

@@ -74,7 +74,7 @@ LANGUAGE_TEMPLATES = {  # level: templates (one drawn per episode); level 5 also
         "it is sunny today; please put the {obj} on the {plate}"],
     5: ["put the {obj} on the {plate}", "place the {obj} onto the {plate}", "could you move the {obj} to the {plate}?"]}
 DESCRIPTIONS = {"red cube": ["crimson block", "small red box", "red square block"],
-                "blue cylinder": ["navy drum", "small blue can", "blue round block"],
+                "blue cylinder": ["navy drum", "small blue can", "blue tube"],
                 "pink plate": ["rose dish", "pink dish", "pinkish round plate"],
                 "green plate": ["lime dish", "green dish", "greenish round plate"]}
 
@@ -254,7 +254,8 @@ class PickPlaceEnv:
                   random factor (training: within +-0.03 m per axis, up to 0.052 m)
       language    (language variations: rewrites, added context, synonyms) three templates per level: 1
                   paraphrase, 2 polite, 3 question, 4 irrelevant context, 5 descriptive names of object and plate
-                  ("crimson block", "rose dish"); with one task it tests robustness to rephrasing only
+                  ("crimson block", "rose dish"); with one task it tests robustness to rephrasing only, with
+                  more also whether the policy still tells the named object and plate apart
       light       (light conditions) key light turned 15L deg about z and 5L deg in elevation, diffuse
                   x(1 +- 0.12L), ambient x(1 +- 0.15L), colour tint 0.08L; from level 4 a second light
       background  (background textures) 1: the table tinted +-20%; 2: table and floor tinted +-40%; 3: random
@@ -300,14 +301,14 @@ class PickPlaceEnv:
 
     # ---------------------------------------------------------------- reset: sample a layout and a shift
     def reset(self, seed=None, options=None):
-        """options: {"shift": ..., "level": ...} to change them for this and later episodes."""
-        options = options or {}
+        """options: {"shift": ..., "level": ...} to change them for this and later episodes; seed None: a random one."""
+        options, seed = options or {}, seed if seed is not None else int(np.random.default_rng().integers(2**31))
         self._configure(options.get("shift", self.shift), options.get("level", self.level))
         # Four streams: the layout draws from rng, the shift from shift_rng, the training jitter and the task from
         # their own ([seed, 2] is collect's action noise), so a seed gives the same task and layout under every
         # shift and the conditions compare episode by episode.
-        self.shift_rng, jitter_rng = np.random.default_rng([seed or 0, 1]), np.random.default_rng([seed or 0, 3])
-        self.task = self.tasks[np.random.default_rng([seed or 0, 4]).integers(len(self.tasks))]
+        self.shift_rng, jitter_rng = np.random.default_rng([seed, 1]), np.random.default_rng([seed, 3])
+        self.task = self.tasks[np.random.default_rng([seed, 4]).integers(len(self.tasks))]
         for _ in range(100):                                             # until the task is in view: the same
             self.rng = np.random.default_rng(seed)                       # layout draws, new shift draws
             self._sample(jitter_rng)
@@ -346,7 +347,7 @@ class PickPlaceEnv:
         template, names = TRAIN_TEMPLATE, {}
         if self.shift == "language":
             template = srng.choice(LANGUAGE_TEMPLATES[lvl])
-            names = {k: srng.choice(v) for k, v in DESCRIPTIONS.items()} if lvl == 5 else {}
+            names = {k: srng.choice(DESCRIPTIONS[k]) for k in self.task} if lvl == 5 else {}
         obj, plate = self.task
         self.instruction = template.format(obj=names.get(obj, obj), plate=names.get(plate, plate))
 
@@ -430,9 +431,9 @@ class PickPlaceEnv:
                                     ["left", "right", "front", "gap"])]
             if srng.random() < 0.5:                                      # the plate too, sideways
                 regions[self.task[1]] = (band(px[1], 1) if srng.random() < 0.5 else band(px[0], -1), py)
-        for name in (self.task[1], *[p for p in PLATES if p != self.task[1]]):
+        for name in PLATES:                                              # a fixed order: a seed's spots do not
             self.model.body_pos[self.body[name]] = [*sample(regions[name], PLATE_RADIUS + 0.005), 0.0]
-        for name in (self.task[0], *[o for o in OBJECTS if o != self.task[0]]):
+        for name in OBJECTS:                                             # depend on which object is named
             self._set_free(self.body[name], sample(regions[name], 0.04), rng.uniform(-np.pi, np.pi))
         for i, b in enumerate(self.confounders):                         # lures draw from the shift's stream,
             if i < lures:                                                # so the layout stays the seed's

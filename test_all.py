@@ -218,13 +218,15 @@ def test_layout_displacement_grows_with_level_and_stays_reachable():
 
 
 def test_instructions_fit_the_tokenizer_and_level_5_renames():
-    limit, train_words = model.ModelConfig().max_text_len, set(model.Tokenizer.words(sim.TRAIN_TEMPLATE))
+    limit = model.ModelConfig().max_text_len
+    train_words = {w for o, p in sim.TASKS for w in model.Tokenizer.words(sim.TRAIN_TEMPLATE.format(obj=o, plate=p))}
     for level, templates in sim.LANGUAGE_TEMPLATES.items():
         for t in templates:
-            for obj in [sim.TASKS[0][0], *sim.DESCRIPTIONS[sim.TASKS[0][0]]]:
-                for plate in [sim.TASKS[0][1], *sim.DESCRIPTIONS[sim.TASKS[0][1]]]:
-                    words = model.Tokenizer.words(t.format(obj=obj, plate=plate))
-                    assert len(words) <= limit, (level, t)
+            for task_obj, task_plate in sim.TASKS:
+                for obj in [task_obj, *sim.DESCRIPTIONS[task_obj]]:
+                    for plate in [task_plate, *sim.DESCRIPTIONS[task_plate]]:
+                        words = model.Tokenizer.words(t.format(obj=obj, plate=plate))
+                        assert len(words) <= limit, (level, t)
     for names in sim.DESCRIPTIONS.values():
         assert all(set(model.Tokenizer.words(n)) - train_words for n in names)  # every name has a new word
     env = sim.PickPlaceEnv("language", level=5)
@@ -266,7 +268,8 @@ def test_tasks_are_drawn_per_episode_and_named_by_the_instruction(tmp_path):
     env = sim.PickPlaceEnv(tasks=4)
     drawn = [env.reset(seed=s)[1]["task"] for s in range(40)]
     assert set(drawn) == set(sim.TASKS)
-    assert [sim.PickPlaceEnv("camera", tasks=4).reset(seed=s)[1]["task"] for s in range(40)] == drawn
+    assert [env.reset(seed=s, options={"shift": "camera"})[1]["task"] for s in range(40)] == drawn
+    env.reset(seed=0, options={"shift": "standard"})
     assert {sim.PickPlaceEnv(tasks=2).reset(seed=s)[1]["task"] for s in range(20)} == set(sim.TASKS[:2])
     for seed in range(8):
         _, info = env.reset(seed=seed)
@@ -1156,9 +1159,15 @@ def test_deploy_drops_head_and_keeps_actions(variant):
 def test_target_readout_reads_the_words_and_is_dropped_at_deployment():
     """The grounding auxiliary: positions (B, 2, 3) read from the words' states; its loss trains the backbone's
     words and stem; deploy() drops it and the actions stay the same."""
-    cfg = dataclasses.replace(tiny_cfg("pi05"), target_readout=True)
+    cfg = tiny_cfg("full", target_readout=True, d_model=48, n_layers=3)  # 48 != the 32 image tokens
     policy, obs = make_policy(cfg), make_batch(cfg)
+    entering = []
+    policy.backbone.layers[-1].register_forward_pre_hook(lambda m, args: entering.append(args[0]))
+    ids, real = policy.tokenizer.encode(obs["instruction"])
     out = policy(dict(obs))
+    words = entering[0][:, 32:32 + ids.shape[1]]                         # (B, L, d) the words entering the last layer
+    mean = (words * real[..., None]).sum(1) / real.sum(1, keepdim=True)
+    torch.testing.assert_close(policy.target_head(mean).unflatten(1, (2, 3)) / 10, out["target"])
     assert out["target"].shape == (2, 2, 3)
     target = torch.rand(2, 2, 3) * 0.2
     loss, terms = losses.total_loss(out, {"target": target}, losses.LossWeights(target=2.0))
@@ -1167,7 +1176,10 @@ def test_target_readout_reads_the_words_and_is_dropped_at_deployment():
     policy.zero_grad()
     ((out["target"] - target) ** 2).sum().backward()
     assert policy.backbone.text_emb.weight.grad.abs().sum() > 0 and policy.backbone.stem[0].weight.grad.abs().sum() > 0
-    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.expert.parameters())
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in [*policy.expert.parameters(),
+                                                                    *policy.head.parameters()])
+    with pytest.raises(ValueError, match="target_readout needs n_layers >= 2"):
+        tiny_cfg("pi05", target_readout=True, n_layers=1)
     deployed = policy.deploy()
     assert deployed.target_head is None and not any("target_head" in k for k in deployed.state_dict())
     assert deployed(dict(obs))["target"] is None
@@ -1534,8 +1546,8 @@ def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
 
 def test_a_multi_task_run_reads_its_targets_and_is_evaluated_on_its_tasks(tmp_path, capsys):
     data, out = str(tmp_path / "demos"), str(tmp_path / "run")
-    train.main(tiny_args(data, out, "--variant", "pi05", "--tasks", "2", "--target-readout", "--episodes", "4",
-                         "--eval-episodes", "0"))
+    train.main(tiny_args(data, out, "--variant", "pi05", "--tasks", "2", "--target-readout", "--n-layers", "2",
+                         "--episodes", "4", "--eval-episodes", "0"))
     assert " target " in capsys.readouterr().out                        # the grounding term is in the log line
     rc = evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--episodes", "6", "--videos", "0",
                         "--out", str(tmp_path / "eval")])
@@ -1556,6 +1568,9 @@ class HeadsFor:
     def eval(self):
         return self
 
+    def parameters(self):
+        return iter([torch.zeros(1)])
+
     def sample_actions(self, batch, noise):
         self.env.reset(seed=evaluate.VAL_SEED + self.calls)
         self.calls += 1
@@ -1570,11 +1585,11 @@ class HeadsFor:
 def test_instruction_swap_tells_a_grounded_policy_from_a_word_blind_one():
     grounded = evaluate.instruction_swap(HeadsFor(4), 4, episodes=6)
     assert [r["instruction names"] for r in grounded] == [" -> ".join(t) for t in sim.TASKS]
-    assert all(r["heads to the named object %"] == 100 for r in grounded)
-    assert all(r["moved by the words (cm)"] > 5 * r["moved by the noise (cm)"] for r in grounded)
+    assert all(r["points to the named object %"] == 100 for r in grounded)
+    assert all(r["moved by naming the other object (cm)"] > 5 * r["moved by the noise (cm)"] for r in grounded)
     blind = evaluate.instruction_swap(HeadsFor(2, blind=True), 2, episodes=6)
-    assert blind[0]["heads to the named object %"] == 100 and blind[1]["heads to the named object %"] == 0
-    assert all(r["moved by the words (cm)"] == 0 < r["moved by the noise (cm)"] for r in blind)
+    assert blind[0]["points to the named object %"] == 100 and blind[1]["points to the named object %"] == 0
+    assert all(r["moved by naming the other object (cm)"] == 0 < r["moved by the noise (cm)"] for r in blind)
 
 
 def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run):

@@ -66,10 +66,9 @@ class TrainConfig:
         for name, lo, hi in (("episodes", 1, None), ("data_seed", 0, None), ("tasks", 1, len(sim.TASKS)),
                              ("steps", 1, None), ("batch_size", 1, None), ("warmup", 0, None),
                              ("weight_decay", 0, None), ("ema", 0, 1), ("shift_pad", 0, None),
-                             ("render_batch", 1, self.batch_size),
-                             ("render_horizons", 1, None), ("render_views", 1, None), ("render_size", 1, None),
-                             ("seed", 0, None), ("eval_episodes", 0, None), ("ckpt_every", 1, None),
-                             ("log_every", 0, None)):
+                             ("render_batch", 1, self.batch_size), ("render_horizons", 1, None),
+                             ("render_views", 1, None), ("render_size", 1, None), ("seed", 0, None),
+                             ("eval_episodes", 0, None), ("ckpt_every", 1, None), ("log_every", 0, None)):
             value = getattr(self, name)
             if not math.isfinite(value) or value < lo or (hi is not None and value > hi):
                 want = f">= {lo}" if hi is None else f"in {lo}..{hi}"
@@ -269,7 +268,7 @@ def bench(cfg, variants, steps=20):
 
 
 GROUPS = (("stem", "backbone.stem"), ("backbone", "backbone."), ("world tokens", "world."), ("expert", "expert."),
-          ("head", "head."))                                            # first matching prefix wins
+          ("head", "head."), ("target head", "target_head."))           # first matching prefix wins
 
 
 def gradient_norms(ckpt_path, batches=20):
@@ -291,6 +290,8 @@ def gradient_norms(ckpt_path, batches=20):
         batch = demos.policy_batch(idx, rng, cfg.shift_pad, keep)
         out = policy(batch, world_index=torch.arange(keep) if keep else None)
         terms = {"act": losses.action_loss(out)}
+        if out["target"] is not None:
+            terms["target"] = weights.target * losses.target_loss(out, batch["target"])
         if keep:
             targets = demos.world_targets(idx[:keep], rng, cfg, policy.cfg.has_future)
             _, cur, _ = losses.current_loss(out["world"], targets["cur"], weights)
