@@ -431,9 +431,10 @@ class PickPlaceEnv:
                                     ["left", "right", "front", "gap"])]
             if srng.random() < 0.5:                                      # the plate too, sideways
                 regions[self.task[1]] = (band(px[1], 1) if srng.random() < 0.5 else band(px[0], -1), py)
-        for name in PLATES:                                              # a fixed order: a seed's spots do not
+        first = lambda names, region: sorted(names, key=lambda n: regions[n] is region)  # noqa: E731  displaced
+        for name in first(PLATES, PLATE_REGION):                         # first, into their narrow band; else a
             self.model.body_pos[self.body[name]] = [*sample(regions[name], PLATE_RADIUS + 0.005), 0.0]
-        for name in OBJECTS:                                             # depend on which object is named
+        for name in first(OBJECTS, OBJ_REGION):                          # fixed order, whatever the task
             self._set_free(self.body[name], sample(regions[name], 0.04), rng.uniform(-np.pi, np.pi))
         for i, b in enumerate(self.confounders):                         # lures draw from the shift's stream,
             if i < lures:                                                # so the layout stays the seed's

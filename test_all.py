@@ -282,6 +282,9 @@ def test_tasks_are_drawn_per_episode_and_named_by_the_instruction(tmp_path):
         ids = [env.model.body(n).id for n in env.task]
         assert ep["target"].shape == (len(ep["state"]), 2, 3)
         assert np.allclose(ep["target"], ep["poses"][:, ids, :3])    # the named object's and plate's positions
+    layout = sim.PickPlaceEnv("layout", tasks=4)
+    for i in range(100):                         # a displaced body is placed first, into its narrow band
+        layout.reset(seed=evaluate.VAL_SEED + i, options={"level": 1 + i % 5})
     with pytest.raises(ValueError, match="tasks must be an integer in 1..4"):
         sim.PickPlaceEnv(tasks=5)
 
@@ -1668,11 +1671,12 @@ def test_gradient_norms_show_which_term_reaches_which_part(tiny_run):
     assert rows["cur_rgb"][col["stem"]] > 0                  # through the geometry, sg[f^img] notwithstanding
 
 
-def test_the_expert_solves_every_level_of_the_layout_shift(tmp_path):
-    report = evaluate.evaluate(None, ["layout"], 5, evaluate.VAL_SEED, evaluate.LEVELS, 1, str(tmp_path), videos=0,
-                               progress=False)
+@pytest.mark.parametrize("tasks, episodes", [(1, 5), (4, 15)])
+def test_the_expert_solves_every_level_of_the_layout_shift(tmp_path, tasks, episodes):
+    report = evaluate.evaluate(None, ["layout"], episodes, evaluate.VAL_SEED, evaluate.LEVELS, 1, str(tmp_path),
+                               videos=0, progress=False, tasks=tasks)
     assert report["rates"]["layout"]["levels"] == {str(lv): 1.0 for lv in evaluate.LEVELS}
-    assert report["rates"]["layout"]["outcomes"]["success"] == 5
+    assert report["rates"]["layout"]["outcomes"]["success"] == episodes
 
 
 def test_resume_continues_exactly(tiny_run, tmp_path):
