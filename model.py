@@ -284,7 +284,8 @@ class WorldTokens(nn.Module):
 class ActionExpert(nn.Module):
     """pi0/pi0.5 Action Expert (eq:world_conditioned_action): a robot-state token and H_a noisy action tokens; each
     layer's queries attend to [backbone K/V of that layer, expert K/V]. World tokens reach it only through this
-    attention: no world-to-action projector. Teaching scale: width d_expert instead of pi0's 300M-parameter Gemma."""
+    attention: no world-to-action projector (with target_to_expert the state token also carries the read-out
+    target positions). Teaching scale: width d_expert instead of pi0's 300M-parameter Gemma."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -458,9 +459,10 @@ class Policy(nn.Module):
 
     def encode(self, obs, out_rows=None):
         """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache.
-        out_rows (training): the samples whose H^S, H^P the head reads. The expert reads only K/V, so nothing else
-        needs the last layer's output: computing it for those rows alone gives the same values and gradients and
-        saves a last-layer backward over the whole batch (10% of a `full` step, train.py --bench)."""
+        out_rows (training): the samples whose H^S, H^P the head reads. The expert reads only K/V (and the target
+        read-out, taken before the last layer), so nothing else needs the last layer's output: computing it for
+        those rows alone gives the same values and gradients and saves a last-layer backward over the whole batch
+        (10% of a `full` step, train.py --bench)."""
         ids, text_mask = (x.to(obs["rgb"].device) for x in self.tokenizer.encode(obs["instruction"]))
         world = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None
         h, kv, mask, feat, text = self.backbone(obs["rgb"], ids, text_mask, world, out_rows)
@@ -473,7 +475,7 @@ class Policy(nn.Module):
         if self.target_head is not None:  # (B, 2, 3) metres; the layer outputs decimetres, unit-scale targets
             target = self.target_head(text).unflatten(1, (2, 3)) / 10
         if self.cfg.target_to_expert:
-            state = torch.cat([state, target.flatten(1) * 10], 1)  # (B, S + 6) the expert's state token input
+            state = torch.cat([state, target.flatten(1) * 10], 1)  # (B, S + 6); not detached: L_act shapes it too
         return Prefix(kv, mask, None if out_rows is not None else h[:, :n_vl], h_s, h_p, feat, state, target)
 
     def velocity(self, prefix, x_t, t):
@@ -550,7 +552,7 @@ class Policy(nn.Module):
         return policy
 
 
-CKPT_FORMAT = "gaussiandream-pp-teaching/3"
+CKPT_FORMAT = "gaussiandream-pp-teaching/4"
 
 
 def load_checkpoint(path, map_location="cpu"):
