@@ -449,6 +449,25 @@ def instruction_swap(policy, tasks, episodes=20, seed=VAL_SEED):
              "moved by the noise (cm)": noise[:, t].mean()} for t, n in enumerate(names)]
 
 
+def readout_error(policy, tasks, episodes=20, seed=VAL_SEED):
+    """How well the target read-out (ModelConfig.target_readout) generalises: its xy error (cm) for the named
+    object and plate on the first frames of training layouts (demo seeds 0.., jittered camera as collected) and
+    of validation layouts. A large gap: the words-to-pixels binding was memorised, not learned."""
+    policy, rows = policy.eval(), []
+    for name, env, first in (("training (demo seeds)", sim.PickPlaceEnv(camera_jitter=True, tasks=tasks), 0),
+                             ("validation", sim.PickPlaceEnv(tasks=tasks), seed)):
+        err = []
+        for i in range(episodes):
+            obs, _ = env.reset(seed=first + i)
+            with torch.no_grad():
+                pred = policy.encode(obs_to_batch([obs], next(policy.parameters()).device)).target[0].cpu().numpy()
+            true = env.data.xpos[[env.body[n] for n in env.task]]
+            err.append(np.linalg.norm(pred[:, :2] - true[:, :2], axis=1) * 100)  # (object, plate)
+        rows.append({"layouts": name, "object xy error (cm)": float(np.mean(err, 0)[0]),
+                     "plate xy error (cm)": float(np.mean(err, 0)[1])})
+    return rows
+
+
 def markdown(rows):
     """A list of dicts -> a markdown table, one column per key seen (blank where a row lacks it), floats to 3
     significant digits."""
@@ -550,7 +569,10 @@ def main(argv=None):
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    policy, tasks = policy.deploy().to(args.device), ckpt["train_config"]["tasks"]
+    tasks = ckpt["train_config"]["tasks"]
+    if args.probe and policy.target_head is not None:                    # the read-out is dropped when deployed
+        print(markdown(readout_error(policy.to(args.device), tasks)))
+    policy = policy.deploy().to(args.device)
     if args.probe:
         print(markdown([{"shift": k, "stem change": a, "backbone change": b}
                         for k, (a, b) in feature_change(policy, tasks=tasks).items()]))

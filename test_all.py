@@ -1599,6 +1599,30 @@ class HeadsFor:
         return out
 
 
+class ReadsOut(HeadsFor):
+    """A stand-in read-out: the named object's and plate's true positions, 3 cm and 4 cm off in x and y, on the
+    layouts readout_error resets (training demo seeds with the jittered camera, then validation seeds)."""
+
+    def __init__(self, tasks, episodes):
+        super().__init__(tasks)
+        train = sim.PickPlaceEnv(camera_jitter=True, tasks=tasks)
+        self.layouts = [(train, i) for i in range(episodes)]
+        self.layouts += [(self.env, evaluate.VAL_SEED + i) for i in range(episodes)]
+
+    def encode(self, batch):
+        env, seed = self.layouts[self.calls]
+        self.calls += 1
+        env.reset(seed=seed)
+        true = torch.from_numpy(env.data.xpos[[env.body[n] for n in env.task]]).float()
+        return model.Prefix(*[None] * 7, target=(true + torch.tensor([0.03, 0.04, 0.0]))[None])
+
+
+def test_readout_error_measures_the_named_positions_on_training_and_validation_layouts():
+    rows = evaluate.readout_error(ReadsOut(4, 3), 4, episodes=3)
+    assert [r["layouts"] for r in rows] == ["training (demo seeds)", "validation"]
+    assert all(abs(r["object xy error (cm)"] - 5) < 1e-3 and abs(r["plate xy error (cm)"] - 5) < 1e-3 for r in rows)
+
+
 def test_instruction_swap_tells_a_grounded_policy_from_a_word_blind_one():
     grounded = evaluate.instruction_swap(HeadsFor(4), 4, episodes=6)
     assert [r["instruction names"] for r in grounded] == [" -> ".join(t) for t in sim.TASKS]
