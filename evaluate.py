@@ -428,6 +428,7 @@ def instruction_swap(policy, tasks, episodes=20, seed=VAL_SEED):
     names, policy, device = sim.TASKS[:tasks], policy.eval(), next(policy.parameters()).device
     env = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks)
     heads, words, noise = (np.zeros((episodes, len(names))) for _ in range(3))
+    cos = lambda a, b: a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-9)  # noqa: E731
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         given = [{**obs, "instruction": sim.TRAIN_TEMPLATE.format(obj=o, plate=p)} for o, p in names]
@@ -438,7 +439,6 @@ def instruction_swap(policy, tasks, episodes=20, seed=VAL_SEED):
                                          eps.repeat_interleave(len(names), 0).to(device))[:, :, :2].sum(1).cpu().numpy()
         path, again = path[:len(names)], path[len(names):]             # (T, 2) each, metres
         to = {o: env.data.xpos[env.body[o], :2] - obs["state"][:2] for o in sim.OBJECTS}
-        cos = lambda a, b: a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-9)  # noqa: E731
         for t, (obj, plate) in enumerate(names):
             other = next(o for o in sim.OBJECTS if o != obj)
             heads[i, t] = cos(path[t], to[obj]) > cos(path[t], to[other])
@@ -453,14 +453,14 @@ def readout_error(policy, tasks, episodes=20, seed=VAL_SEED):
     """How well the target read-out (ModelConfig.target_readout) generalises: its xy error (cm) for the named
     object and plate on the first frames of training layouts (demo seeds 0.., jittered camera as collected) and
     of validation layouts. A large gap: the words-to-pixels binding was memorised, not learned."""
-    policy, rows = policy.eval(), []
+    policy, rows, device = policy.eval(), [], next(policy.parameters()).device
     for name, env, first in (("training (demo seeds)", sim.PickPlaceEnv(camera_jitter=True, tasks=tasks), 0),
                              ("validation", sim.PickPlaceEnv(tasks=tasks), seed)):
         err = []
         for i in range(episodes):
             obs, _ = env.reset(seed=first + i)
             with torch.no_grad():
-                pred = policy.encode(obs_to_batch([obs], next(policy.parameters()).device)).target[0].cpu().numpy()
+                pred = policy.encode(obs_to_batch([obs], device)).target[0].cpu().numpy()  # (2, 3)
             true = env.data.xpos[[env.body[n] for n in env.task]]
             err.append(np.linalg.norm(pred[:, :2] - true[:, :2], axis=1) * 100)  # (object, plate)
         rows.append({"layouts": name, "object xy error (cm)": float(np.mean(err, 0)[0]),
