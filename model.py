@@ -53,7 +53,6 @@ class ModelConfig:
     detach_image_features: bool = True  # sg[f^img] too: the head's colours do not train the policy's stem
     camera_frame_rays: bool = False  # state tokens' rays in the agentview's own frame: blind to its pose
     target_readout: bool = False    # the words predict where the named object and plate are (a grounding loss)
-    target_to_expert: bool = False  # the expert reads that prediction beside the robot state (kept when deployed)
     depth_min: float = 0.05         # metres, lower end of the bounded depth activation
     depth_max: float = 2.0          # metres, upper end of the bounded depth activation
     scale_log_range: float = 3.0    # Gaussian scale = one field-pixel footprint * exp(+-scale_log_range * tanh(.))
@@ -76,8 +75,7 @@ class ModelConfig:
                          (self.image_size % 2 ** self.stem_layers == 0, "image_size must divide by 2**stem_layers"),
                          (self.vocab[:2] == (PAD, UNK), "vocab must start with (pad, unk)"),
                          (self.n_layers >= 2 or not self.target_readout,
-                          "target_readout needs n_layers >= 2 (it reads the words after they saw the image)"),
-                         (self.target_readout or not self.target_to_expert, "target_to_expert needs target_readout")):
+                          "target_readout needs n_layers >= 2 (it reads the words after they saw the image)")):
             if not ok:
                 raise ValueError(rule)
         for f in dataclasses.fields(self):
@@ -284,14 +282,13 @@ class WorldTokens(nn.Module):
 class ActionExpert(nn.Module):
     """pi0/pi0.5 Action Expert (eq:world_conditioned_action): a robot-state token and H_a noisy action tokens; each
     layer's queries attend to [backbone K/V of that layer, expert K/V]. World tokens reach it only through this
-    attention: no world-to-action projector (with target_to_expert the state token also carries the read-out
-    target positions). Teaching scale: width d_expert instead of pi0's 300M-parameter Gemma."""
+    attention: no world-to-action projector. Teaching scale: width d_expert instead of pi0's 300M-parameter Gemma."""
 
     def __init__(self, cfg):
         super().__init__()
         de = cfg.d_expert
         self.cfg = cfg
-        self.state_in = nn.Linear(cfg.state_dim + (6 if cfg.target_to_expert else 0), de)
+        self.state_in = nn.Linear(cfg.state_dim, de)
         self.action_in = nn.Linear(cfg.action_dim, de)
         self.pos = nn.Parameter(torch.randn(1 + cfg.chunk, de) * cfg.init_std)  # (1 + H_a, de)
         self.time_mlp = nn.Sequential(nn.Linear(de, de), nn.SiLU(), nn.Linear(de, de), nn.SiLU())
@@ -409,7 +406,7 @@ class Prefix(NamedTuple):
     h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05; with out_rows (len(out_rows), N_s, d)
     h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05; with out_rows (len(out_rows), N_p, d)
     img_feat: torch.Tensor  # (B, V, d, g, g) stem features
-    state: torch.Tensor  # (B, S) normalised robot state, (B, S + 6) with target_to_expert
+    state: torch.Tensor  # (B, S) normalised robot state
     target: torch.Tensor  # (B, 2, 3) the read-out object and plate positions, metres; None without target_readout
 
 
@@ -425,9 +422,9 @@ class Policy(nn.Module):
         self.expert = ActionExpert(cfg)
         self.head = WorldHead(cfg) if cfg.has_head else None
         # Grounding (not in the paper; teaching scale, where nothing pretrained ties words to pixels): (object xyz,
-        # plate xyz) of the named task, read from the words; training only unless the expert reads it.
+        # plate xyz) of the named task, read from the words; training only, like the head.
         self.target_head = nn.Sequential(nn.RMSNorm(cfg.d_model), nn.Linear(cfg.d_model, 6)) \
-            if cfg.target_readout and (cfg.target_to_expert or not cfg.deployed) else None
+            if cfg.target_readout and not cfg.deployed else None
         for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
@@ -474,8 +471,6 @@ class Policy(nn.Module):
         target = None
         if self.target_head is not None:  # (B, 2, 3) metres; the layer outputs decimetres, unit-scale targets
             target = self.target_head(text).unflatten(1, (2, 3)) / 10
-        if self.cfg.target_to_expert:
-            state = torch.cat([state, target.flatten(1) * 10], 1)  # (B, S + 6); not detached: L_act shapes it too
         return Prefix(kv, mask, None if out_rows is not None else h[:, :n_vl], h_s, h_p, feat, state, target)
 
     def velocity(self, prefix, x_t, t):
@@ -527,8 +522,8 @@ class Policy(nn.Module):
         """A new eval-mode Policy without the training-only heads; the world tokens stay in the prefix."""
         ref = next(self.parameters())
         policy = Policy(dataclasses.replace(self.cfg, deployed=True)).to(ref.device, ref.dtype)
-        drop = ("head.",) if self.cfg.target_to_expert else ("head.", "target_head.")
-        policy.load_state_dict({k: v for k, v in self.state_dict().items() if not k.startswith(drop)})
+        policy.load_state_dict({k: v for k, v in self.state_dict().items()
+                                if not k.startswith(("head.", "target_head."))})
         return policy.eval()
 
     def param_counts(self):
@@ -552,7 +547,7 @@ class Policy(nn.Module):
         return policy
 
 
-CKPT_FORMAT = "gaussiandream-pp-teaching/4"
+CKPT_FORMAT = "gaussiandream-pp-teaching/5"
 
 
 def load_checkpoint(path, map_location="cpu"):

@@ -1190,20 +1190,6 @@ def test_target_readout_reads_the_words_and_is_dropped_at_deployment():
     assert torch.equal(policy.eval().sample_actions(obs, noise), deployed.sample_actions(obs, noise))
 
 
-def test_target_to_expert_feeds_the_read_out_positions_to_the_expert_at_deployment():
-    cfg = tiny_cfg("pi05", target_readout=True, target_to_expert=True)
-    policy, obs = make_policy(cfg), make_batch(cfg)
-    deployed = policy.deploy()
-    noise = torch.randn(2, cfg.chunk, cfg.action_dim)
-    before = deployed.sample_actions(obs, noise)
-    assert deployed.target_head is not None and torch.equal(before, policy.eval().sample_actions(obs, noise))
-    with torch.no_grad():
-        deployed.target_head[1].bias += 1.0                             # another read-out position ...
-    assert not torch.allclose(deployed.sample_actions(obs, noise), before)  # ... other actions
-    with pytest.raises(ValueError, match="target_to_expert needs target_readout"):
-        tiny_cfg("pi05", target_to_expert=True)
-
-
 def test_unprojection_inverts_pinhole_projection():
     gen = torch.Generator().manual_seed(1)
     B, V, h, w, size = 2, 2, 8, 8, 64
