@@ -521,8 +521,8 @@ def main(argv=None):
     p.add_argument("--latency", action="store_true", help="time one action chunk against pi05 and stop")
     p.add_argument("--pi05-ckpt", default="runs/pi05/ckpt.pt", help="baseline checkpoint for --latency")
     p.add_argument("--compare", nargs="+", metavar="REPORT", help="print the main table from report.json files "
-                   "(baseline variant first) and write --chart, then stop")
-    p.add_argument("--chart", default="results/main_table.png", help="bar chart written by --compare")
+                   "(baseline variant first), write --chart if given, then stop")
+    p.add_argument("--chart", default="", help="bar chart PNG written by --compare")
     args = p.parse_args(argv)
     if args.compare:
         missing = [r for r in args.compare if not os.path.exists(r)]
