@@ -51,6 +51,7 @@ class ModelConfig:
     field_size: int = 16            # Gaussians per view side, pixel-aligned with the image
     field_dim: int = 64             # channels C of the Gaussian feature field F^G
     detach_image_features: bool = True  # sg[f^img] too: the head's colours do not train the policy's stem
+    fine_image_features: bool = False  # f^img is the stem's map at the field's resolution, not its token grid
     camera_frame_rays: bool = False  # state tokens' rays in the agentview's own frame: blind to its pose
     target_readout: bool = False    # the words predict where the named object and plate are (a grounding loss)
     depth_min: float = 0.05         # metres, lower end of the bounded depth activation
@@ -73,6 +74,9 @@ class ModelConfig:
                          (up * grid == self.field_size and up & (up - 1) == 0,
                           "field_size must be sqrt(n_state_tokens) times a power of 2"),
                          (self.image_size % 2 ** self.stem_layers == 0, "image_size must divide by 2**stem_layers"),
+                         (not self.fine_image_features or any(self.image_size == self.field_size * 2 ** k
+                                                              for k in range(1, self.stem_layers + 1)),
+                          "fine_image_features needs image_size = field_size * 2**k, k in 1..stem_layers"),
                          (self.vocab[:2] == (PAD, UNK), "vocab must start with (pad, unk)"),
                          (self.n_layers >= 2 or not self.target_readout,
                           "target_readout needs n_layers >= 2 (it reads the words after they saw the image)")):
@@ -216,6 +220,9 @@ class Backbone(nn.Module):
         d, c, g = cfg.d_model, cfg.stem_channels, cfg.image_size // 2 ** cfg.stem_layers
         convs = [m for i in range(cfg.stem_layers) for m in (nn.Conv2d(5 if i == 0 else c, c, 3, 2, 1), nn.GELU())]
         self.stem = nn.Sequential(*convs, nn.Conv2d(c, d, 1))  # shared by all views; input RGB + (x, y) planes
+        # f^img for H_app: the token features, or with fine_image_features the map after the convs that bring the
+        # image to the field's resolution (the tokens are 16 px wide, a cube 4-5 px)
+        self.fine_end = 2 * int(math.log2(cfg.image_size // cfg.field_size)) if cfg.fine_image_features else None
         ramp = torch.linspace(-1, 1, cfg.image_size)
         self.register_buffer("coords", torch.stack(torch.meshgrid(ramp, ramp, indexing="xy")), False)  # (2, H, W)
         self.stem_norm = nn.RMSNorm(d)  # content and position enter on the same scale
@@ -227,12 +234,13 @@ class Backbone(nn.Module):
         self.norm = nn.RMSNorm(d)
 
     def forward(self, rgb, ids, text_mask, world=None, out_rows=None):
-        """Returns the final hidden states (B, Lp, d), the per-layer K/V, the key mask, the stem features and the
+        """Returns the final hidden states (B, Lp, d), the per-layer K/V, the key mask, f^img and the
         mean state of the words entering the last layer (B, d), whose keys and values the expert reads there.
         out_rows (training): the last layer computes its output for the world tokens of these samples only."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
-        feat = self.stem(pix).unflatten(0, (B, V))  # (B, V, d, g, g)
+        mid = self.stem[:self.fine_end](pix) if self.fine_end else pix  # (B*V, c, f, f) with fine_image_features
+        feat = self.stem[self.fine_end or 0:](mid).unflatten(0, (B, V))  # (B, V, d, g, g)
         img = self.stem_norm(feat.flatten(3).transpose(2, 3)) + self.img_pos + self.view_emb[:V, None]  # (B,V,g*g,d)
         x = [img.flatten(1, 2), self.text_emb(ids) + self.text_pos]  # (B, V*g*g, d), (B, L, d)
         words = slice(x[0].shape[1], x[0].shape[1] + ids.shape[1])  # where the word tokens sit in the prefix
@@ -248,7 +256,8 @@ class Backbone(nn.Module):
         text = (x[:, words] * real).sum(1) / real.sum(1).clamp(min=1)  # (B, d) the words entering the last layer
         out = (out_rows, world.shape[1] if world is not None else 0) if out_rows is not None else None
         x, kv_l = self.layers[-1](x, mask, out=out)
-        return self.norm(x), kv + [kv_l], mask, feat, text
+        f_img = mid.unflatten(0, (B, V)) if self.fine_end else feat  # (B, V, c, f, f) or (B, V, d, g, g)
+        return self.norm(x), kv + [kv_l], mask, f_img, text
 
 
 class WorldTokens(nn.Module):
@@ -353,7 +362,7 @@ class WorldHead(nn.Module):
         ups = [m for _ in range(int(math.log2(cfg.field_size // math.isqrt(cfg.n_state_tokens))))
                for m in (nn.Upsample(scale_factor=2), nn.Conv2d(C, C, 3, padding=1), nn.GELU())]
         self.d_state = nn.Sequential(nn.Conv2d(d, C, 1), *ups)  # D_state: (d, grid, grid) -> (C, f, f)
-        self.img_proj = nn.Conv2d(d, C, 1)  # current-image (stem) features for H_app
+        self.img_proj = nn.Conv2d(cfg.stem_channels if cfg.fine_image_features else d, C, 1)  # f^img for H_app
         self.current = GaussianDecoder(cfg)
         if cfg.has_future:
             self.horizon_emb = nn.Parameter(torch.randn(cfg.n_pred_tokens, d) * cfg.init_std)  # e_h
@@ -373,7 +382,7 @@ class WorldHead(nn.Module):
         # f^img is the from-scratch stem the policy itself uses (the paper's is a pretrained encoder): detached by
         # default, else RGB reconstruction retrains the policy's only visual features (results/README.md)
         img_feat = img_feat.detach() if cfg.detach_image_features else img_feat
-        img = self.img_proj(img_feat.flatten(0, 1))  # (B*V, C, g, g), projected before the (linear) resampling
+        img = self.img_proj(img_feat.flatten(0, 1))  # (B*V, C, g, g) or (B*V, C, f, f), projected before resampling
         img = F.interpolate(img, size=(f, f), mode="bilinear", align_corners=False).unflatten(0, (B, V))  # (B,V,C,f,f)
         world = self.current(field, img, K, viewmat)
         if not cfg.has_future:
@@ -405,7 +414,7 @@ class Prefix(NamedTuple):
     h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL; None when encoded with out_rows
     h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05; with out_rows (len(out_rows), N_s, d)
     h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05; with out_rows (len(out_rows), N_p, d)
-    img_feat: torch.Tensor  # (B, V, d, g, g) stem features
+    img_feat: torch.Tensor  # (B, V, d, g, g) stem features, f^img; (B, V, c, f, f) with fine_image_features
     state: torch.Tensor  # (B, S) normalised robot state
     target: torch.Tensor  # (B, 2, 3) the read-out object and plate positions, metres; None without target_readout
 

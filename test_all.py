@@ -1102,6 +1102,27 @@ def test_detached_image_features_keep_the_head_out_of_the_stem():
     assert grads[0] > 0 and grads[1] == 0
 
 
+def test_fine_image_features_are_the_stems_map_at_the_field_resolution():
+    """fine_image_features hands H_app the stem's map where it reaches the field's size (one cell per Gaussian),
+    not the token grid; the policy's own tokens and keys are the same as without it."""
+    coarse, fine = make_policy(tiny_cfg("full")), make_policy(tiny_cfg("full", fine_image_features=True))
+    fine.load_state_dict({k: v for k, v in coarse.state_dict().items() if not k.startswith("head.img_proj")},
+                         strict=False)
+    batch, cfg = make_batch(coarse.cfg), fine.cfg
+    with torch.no_grad():
+        p_c, p_f = coarse.encode(batch), fine.encode(batch)
+        B, V, s = batch["rgb"].shape[:2] + (cfg.image_size,)
+        pix = torch.cat([batch["rgb"].flatten(0, 1) * 2 - 1, fine.backbone.coords.expand(B * V, -1, -1, -1)], 1)
+        want = fine.backbone.stem[:2](pix).unflatten(0, (B, V))          # one stride-2 conv: 16 px -> the 8 field
+    assert p_f.img_feat.shape == (B, V, cfg.stem_channels, cfg.field_size, cfg.field_size)
+    assert torch.allclose(p_f.img_feat, want)
+    assert p_c.img_feat.shape[2:] == (cfg.d_model, 4, 4)                 # the token grid
+    assert all(torch.equal(a, b) for (ka, va), (kb, vb) in zip(p_c.kv, p_f.kv) for a, b in ((ka, kb), (va, vb)))
+    assert fine(batch)["world"]["sh"].shape == coarse(batch)["world"]["sh"].shape
+    with pytest.raises(ValueError, match="fine_image_features needs image_size = field_size"):
+        tiny_cfg("full", fine_image_features=True, field_size=16)
+
+
 def test_camera_frame_rays_make_the_world_tokens_blind_to_the_camera_pose():
     for blind in (False, True):
         cfg = tiny_cfg("tokens", camera_frame_rays=blind)

@@ -82,8 +82,8 @@ TINY = {"episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch":
         "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0,                       # TrainConfig
         "d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # model.ModelConfig
 NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every")
-HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "detach_image_features", "field_size",
-             "field_dim", "depth_min", "depth_max", "scale_log_range")
+HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "detach_image_features",
+             "fine_image_features", "field_size", "field_dim", "depth_min", "depth_max", "scale_log_range")
 TOKENS_ONLY = ("camera_frame_rays", "n_state_tokens", "n_pred_tokens", "horizons")
 
 
