@@ -222,7 +222,7 @@ class Backbone(nn.Module):
         self.stem = nn.Sequential(*convs, nn.Conv2d(c, d, 1))  # shared by all views; input RGB + (x, y) planes
         # f^img for H_app: the token features, or with fine_image_features the map after the convs that bring the
         # image to the field's resolution (the tokens are 16 px wide, a cube 4-5 px)
-        self.fine_end = 2 * int(math.log2(cfg.image_size // cfg.field_size)) if cfg.fine_image_features else None
+        self.fine_end = 2 * int(math.log2(cfg.image_size // cfg.field_size)) if cfg.fine_image_features else 0
         ramp = torch.linspace(-1, 1, cfg.image_size)
         self.register_buffer("coords", torch.stack(torch.meshgrid(ramp, ramp, indexing="xy")), False)  # (2, H, W)
         self.stem_norm = nn.RMSNorm(d)  # content and position enter on the same scale
@@ -239,8 +239,8 @@ class Backbone(nn.Module):
         out_rows (training): the last layer computes its output for the world tokens of these samples only."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
-        mid = self.stem[:self.fine_end](pix) if self.fine_end else pix  # (B*V, c, f, f) with fine_image_features
-        feat = self.stem[self.fine_end or 0:](mid).unflatten(0, (B, V))  # (B, V, d, g, g)
+        mid = self.stem[:self.fine_end](pix)  # (B*V, c, f, f) with fine_image_features; else pix (empty slice)
+        feat = self.stem[self.fine_end:](mid).unflatten(0, (B, V))  # (B, V, d, g, g)
         img = self.stem_norm(feat.flatten(3).transpose(2, 3)) + self.img_pos + self.view_emb[:V, None]  # (B,V,g*g,d)
         x = [img.flatten(1, 2), self.text_emb(ids) + self.text_pos]  # (B, V*g*g, d), (B, L, d)
         words = slice(x[0].shape[1], x[0].shape[1] + ids.shape[1])  # where the word tokens sit in the prefix

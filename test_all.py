@@ -1111,7 +1111,7 @@ def test_fine_image_features_are_the_stems_map_at_the_field_resolution():
     batch, cfg = make_batch(coarse.cfg), fine.cfg
     with torch.no_grad():
         p_c, p_f = coarse.encode(batch), fine.encode(batch)
-        B, V, s = batch["rgb"].shape[:2] + (cfg.image_size,)
+        B, V = batch["rgb"].shape[:2]
         pix = torch.cat([batch["rgb"].flatten(0, 1) * 2 - 1, fine.backbone.coords.expand(B * V, -1, -1, -1)], 1)
         want = fine.backbone.stem[:2](pix).unflatten(0, (B, V))          # one stride-2 conv: 16 px -> the 8 field
     assert p_f.img_feat.shape == (B, V, cfg.stem_channels, cfg.field_size, cfg.field_size)
