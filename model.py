@@ -51,7 +51,7 @@ class ModelConfig:
     field_size: int = 16            # Gaussians per view side, pixel-aligned with the image
     field_dim: int = 64             # channels C of the Gaussian feature field F^G
     detach_image_features: bool = True  # sg[f^img] too: the head's colours do not train the policy's stem
-    fine_image_features: bool = False  # f^img is the stem's map at the field's resolution, not its token grid
+    fine_image_features: bool = True  # f^img is the stem's map at the field's resolution, not its token grid
     camera_frame_rays: bool = False  # state tokens' rays in the agentview's own frame: blind to its pose
     target_readout: bool = False    # the words predict where the named object and plate are (a grounding loss)
     depth_min: float = 0.05         # metres, lower end of the bounded depth activation

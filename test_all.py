@@ -1105,7 +1105,7 @@ def test_detached_image_features_keep_the_head_out_of_the_stem():
 def test_fine_image_features_are_the_stems_map_at_the_field_resolution():
     """fine_image_features hands H_app the stem's map where it reaches the field's size (one cell per Gaussian),
     not the token grid; the policy's own tokens and keys are the same as without it."""
-    coarse, fine = make_policy(tiny_cfg("full")), make_policy(tiny_cfg("full", fine_image_features=True))
+    coarse, fine = make_policy(tiny_cfg("full", fine_image_features=False)), make_policy(tiny_cfg("full"))
     fine.load_state_dict({k: v for k, v in coarse.state_dict().items() if not k.startswith("head.img_proj")},
                          strict=False)
     batch, cfg = make_batch(coarse.cfg), fine.cfg
@@ -1120,7 +1120,7 @@ def test_fine_image_features_are_the_stems_map_at_the_field_resolution():
     assert all(torch.equal(a, b) for (ka, va), (kb, vb) in zip(p_c.kv, p_f.kv) for a, b in ((ka, kb), (va, vb)))
     assert fine(batch)["world"]["sh"].shape == coarse(batch)["world"]["sh"].shape
     with pytest.raises(ValueError, match="fine_image_features needs image_size = field_size"):
-        tiny_cfg("full", fine_image_features=True, field_size=16)
+        tiny_cfg("full", field_size=16)
 
 
 def test_camera_frame_rays_make_the_world_tokens_blind_to_the_camera_pose():
