@@ -1511,6 +1511,14 @@ def test_every_config_field_is_a_flag_and_tiny_is_a_preset():
     assert set(train.field_help(losses.LossWeights)) == {f.name for f in dataclasses.fields(losses.LossWeights)}
 
 
+def test_bench_builds_every_variant_with_the_model_flags_given(tiny_run):
+    data, _ = tiny_run
+    cfg, model_fields, _, _ = train.parse_args(tiny_args(data, "unused", "--no-fine-image-features"))
+    _, runs = train.bench_setup(cfg, ["pi05", "full"], model_fields)
+    assert [(p.cfg.variant, p.cfg.fine_image_features, p.cfg.d_model) for p, _ in runs.values()] == \
+        [("pi05", False, train.TINY["d_model"]), ("full", False, train.TINY["d_model"])]
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--steps", "-5"], "steps must be >= 1, got -5"), (["--batch-size", "0"], "batch_size must be >= 1"),
     (["--episodes", "0"], "episodes must be >= 1"), (["--render-batch", "40"], "render_batch must be in 1..32"),

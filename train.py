@@ -234,11 +234,12 @@ def clip_gradients(policy, max_norm):
             torch.nn.utils.clip_grad_norm_(group, max_norm)
 
 
-def bench_setup(cfg, variants):
-    """Up to 40 cached demos and, per variant, a fresh policy with its optimiser (for --bench and --profile)."""
+def bench_setup(cfg, variants, model_fields):
+    """Up to 40 cached demos and, per variant, a fresh policy (model_fields: ModelConfig fields to change) with its
+    optimiser (for --bench and --profile)."""
     files = collect_demos(cfg, min(cfg.episodes, 40))
     vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
-    cfgs = {v: model.ModelConfig(variant=v, vocab=vocab) for v in variants}
+    cfgs = {v: model.ModelConfig(**{**model_fields, "variant": v, "vocab": vocab}) for v in variants}
     demos = Demos(files, cfgs[variants[0]].chunk, cfgs[variants[0]].horizons, cfgs[variants[0]].field_size)
     runs = {}
     for v, mcfg in cfgs.items():
@@ -248,15 +249,15 @@ def bench_setup(cfg, variants):
     return demos, runs
 
 
-def bench(cfg, variants, steps=20):
+def bench(cfg, weights, model_fields, variants, steps=20):
     """Parameters and median training-step time of each variant at the same batch size, interleaved in one run
     (the machine may be shared: compare the ratios)."""
-    demos, runs = bench_setup(cfg, variants)
+    demos, runs = bench_setup(cfg, variants, model_fields)
     rng, times = np.random.default_rng(0), {v: [] for v in variants}
     for i in range(steps + 2):                                           # 2 warm-up rounds
         for v in variants:
             t0 = time.perf_counter()
-            train_step(*runs[v], demos, cfg, losses.LossWeights(), rng, torch.device("cpu"))
+            train_step(*runs[v], demos, cfg, weights, rng, torch.device("cpu"))
             if i >= 2:
                 times[v].append(time.perf_counter() - t0)
     base = np.median(times[variants[0]])
@@ -310,12 +311,13 @@ def gradient_norms(ckpt_path, batches=20):
                               for name, per in norms.items()])
 
 
-def profile_step(cfg, variant="full", steps=5):
+def profile_step(cfg, weights, model_fields, steps=5):
     """Where one training step's time goes: torch.profiler over `steps` steps (after 2 warm-up steps), summed
     by the labels train_step, Policy.forward and losses.render put on each part."""
-    demos, runs = bench_setup(cfg, [variant])
+    variant = cfg.variant
+    demos, runs = bench_setup(cfg, [variant], model_fields)
     (policy, opt), rng = runs[variant], np.random.default_rng(0)
-    run = lambda: train_step(policy, opt, demos, cfg, losses.LossWeights(), rng, torch.device("cpu"))  # noqa: E731
+    run = lambda: train_step(policy, opt, demos, cfg, weights, rng, torch.device("cpu"))  # noqa: E731
     run(), run()
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         t0 = time.perf_counter()
@@ -540,10 +542,10 @@ def main(argv=None):
     cfg, model_fields, weights, args = parse_args(argv)
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
     if args["bench"]:
-        bench(cfg, model.VARIANTS)
+        bench(cfg, weights, model_fields, model.VARIANTS)
         return
     if args["profile"]:
-        profile_step(cfg, cfg.variant)
+        profile_step(cfg, weights, model_fields)
         return
     if args["grad_norms"]:
         print(gradient_norms(os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")))
