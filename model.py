@@ -76,7 +76,8 @@ class ModelConfig:
                          (self.image_size % 2 ** self.stem_layers == 0, "image_size must divide by 2**stem_layers"),
                          (not self.fine_image_features or any(self.image_size == self.field_size * 2 ** k
                                                               for k in range(1, self.stem_layers + 1)),
-                          "fine_image_features needs image_size = field_size * 2**k, k in 1..stem_layers"),
+                          "fine_image_features needs image_size = field_size * 2**k, k in 1..stem_layers "
+                          "(or --no-fine-image-features)"),
                          (self.vocab[:2] == (PAD, UNK), "vocab must start with (pad, unk)"),
                          (self.n_layers >= 2 or not self.target_readout,
                           "target_readout needs n_layers >= 2 (it reads the words after they saw the image)")):
@@ -220,8 +221,8 @@ class Backbone(nn.Module):
         d, c, g = cfg.d_model, cfg.stem_channels, cfg.image_size // 2 ** cfg.stem_layers
         convs = [m for i in range(cfg.stem_layers) for m in (nn.Conv2d(5 if i == 0 else c, c, 3, 2, 1), nn.GELU())]
         self.stem = nn.Sequential(*convs, nn.Conv2d(c, d, 1))  # shared by all views; input RGB + (x, y) planes
-        # f^img for H_app: the token features, or with fine_image_features the map after the convs that bring the
-        # image to the field's resolution (the tokens are 16 px wide, a cube 4-5 px)
+        # f^img for H_app: the map after the convs that bring the image to the field's resolution, one cell per
+        # Gaussian (the tokens are 16 px wide, a cube 4-5 px); the token features without fine_image_features
         self.fine_end = 2 * int(math.log2(cfg.image_size // cfg.field_size)) if cfg.fine_image_features else 0
         ramp = torch.linspace(-1, 1, cfg.image_size)
         self.register_buffer("coords", torch.stack(torch.meshgrid(ramp, ramp, indexing="xy")), False)  # (2, H, W)
@@ -239,7 +240,7 @@ class Backbone(nn.Module):
         out_rows (training): the last layer computes its output for the world tokens of these samples only."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
-        mid = self.stem[:self.fine_end](pix)  # (B*V, c, f, f) with fine_image_features; else pix (empty slice)
+        mid = self.stem[:self.fine_end](pix)  # (B*V, c, f, f); without fine_image_features pix (empty slice)
         feat = self.stem[self.fine_end:](mid).unflatten(0, (B, V))  # (B, V, d, g, g)
         img = self.stem_norm(feat.flatten(3).transpose(2, 3)) + self.img_pos + self.view_emb[:V, None]  # (B,V,g*g,d)
         x = [img.flatten(1, 2), self.text_emb(ids) + self.text_pos]  # (B, V*g*g, d), (B, L, d)
@@ -414,7 +415,7 @@ class Prefix(NamedTuple):
     h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL; None when encoded with out_rows
     h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05; with out_rows (len(out_rows), N_s, d)
     h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05; with out_rows (len(out_rows), N_p, d)
-    img_feat: torch.Tensor  # (B, V, d, g, g) stem features, f^img; (B, V, c, f, f) with fine_image_features
+    img_feat: torch.Tensor  # (B, V, c, f, f) stem features, f^img; (B, V, d, g, g) without fine_image_features
     state: torch.Tensor  # (B, S) normalised robot state
     target: torch.Tensor  # (B, 2, 3) the read-out object and plate positions, metres; None without target_readout
 

@@ -1511,12 +1511,18 @@ def test_every_config_field_is_a_flag_and_tiny_is_a_preset():
     assert set(train.field_help(losses.LossWeights)) == {f.name for f in dataclasses.fields(losses.LossWeights)}
 
 
-def test_bench_builds_every_variant_with_the_model_flags_given(tiny_run):
+def test_bench_trains_with_the_model_flags_and_loss_weights_given(tiny_run, monkeypatch):
     data, _ = tiny_run
-    cfg, model_fields, _, _ = train.parse_args(tiny_args(data, "unused", "--no-fine-image-features"))
+    cfg, model_fields, w, _ = train.parse_args(tiny_args(data, "unused", "--no-fine-image-features",
+                                                         "--lambda-flow", "0"))
     _, runs = train.bench_setup(cfg, ["pi05", "full"], model_fields)
     assert [(p.cfg.variant, p.cfg.fine_image_features, p.cfg.d_model) for p, _ in runs.values()] == \
         [("pi05", False, train.TINY["d_model"]), ("full", False, train.TINY["d_model"])]
+    seen = []
+    monkeypatch.setattr(train, "train_step", lambda policy, opt, demos, cfg, weights, *a: seen.append(
+        (policy.cfg.fine_image_features, weights.flow)))
+    train.bench(cfg, w, model_fields, ["pi05", "full"], steps=1)
+    assert seen == [(False, 0.0)] * 6                                    # 2 warm-up rounds + 1, two variants
 
 
 @pytest.mark.parametrize("argv, message", [
