@@ -401,22 +401,34 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, data_dir="data/wor
 
 
 def feature_change(policy, shifts=("camera", "light", "background"), episodes=20, seed=VAL_SEED, tasks=1):
-    """How far a shift moves the policy's features: the relative change |f(shifted) - f(standard)| / |f(standard)|
-    of the stem's output and of the backbone's output (image and word tokens) on the first frame of the same
-    validation seeds (same layout), levels 1-5 in turn, averaged over episodes. Returns {shift: (stem, backbone)}."""
+    """How far a shift moves the policy, on the first frame of the same validation seeds (same layout and state),
+    levels 1-5 in turn: the relative change |f(shifted) - f(standard)| / |f(standard)| of the stem's output and of
+    the backbone's output (image and word tokens), and how far the first action chunk's gripper path (summed xyz
+    displacement, same flow noise) moves, in cm, where the right path does not move at all. Returns
+    {shift: (stem, backbone, path)}, and under "flow noise" the path's change under a second noise draw, for scale."""
     env, policy = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval()
     device = next(policy.parameters()).device
+    gen = torch.Generator().manual_seed(seed)
+    noise = torch.randn(2, episodes, policy.cfg.chunk, policy.cfg.action_dim, generator=gen)  # (2, E, H_a, A)
 
-    def features(shift):
+    def features(shift, draw=0):
         obs = [env.reset(seed=seed + i, options={"shift": shift, "level": LEVELS[i % len(LEVELS)]})[0]
                for i in range(episodes)]
+        batch = obs_to_batch(obs, device)
         with torch.no_grad():
-            prefix = policy.encode(obs_to_batch(obs, device))
-        return prefix.img_feat.flatten(1), prefix.h_vl.flatten(1)      # (E, V*d*g*g), (E, L*d)
+            prefix = policy.encode(batch)
+            path = policy.sample_actions(batch, noise[draw].to(device))[:, :, :3].sum(1)  # (E, 3) m
+        return prefix.img_feat.flatten(1), prefix.h_vl.flatten(1), path  # (E, V*c*f*f), (E, L*d), (E, 3)
 
     base = features("standard")
-    change = lambda a, b: float(((a - b).norm(dim=1) / b.norm(dim=1)).mean())  # noqa: E731
-    return {shift: tuple(change(f, b) for f, b in zip(features(shift), base)) for shift in shifts}
+    rel = lambda a, b: float(((a - b).norm(dim=1) / b.norm(dim=1)).mean())  # noqa: E731
+    cm = lambda a, b: float((a - b).norm(dim=1).mean() * 100)  # noqa: E731
+    change = {}
+    for shift in shifts:
+        stem, backbone, path = features(shift)
+        change[shift] = (rel(stem, base[0]), rel(backbone, base[1]), cm(path, base[2]))
+    change["flow noise"] = (0.0, 0.0, cm(features("standard", draw=1)[2], base[2]))
+    return change
 
 
 def instruction_swap(policy, tasks, episodes=20, seed=VAL_SEED):
@@ -515,7 +527,7 @@ def main(argv=None):
     p.add_argument("--visualize", action="store_true", help="the decoded-world figure and its errors on held-out "
                    "frames (world_metrics), then stop")
     p.add_argument("--probe", action="store_true", help="how far camera, light and background move the stem's and "
-                   "the backbone's features (feature_change), then stop")
+                   "the backbone's features and the first action chunk (feature_change), then stop")
     p.add_argument("--nominal-camera", action="store_true", help="tell the policy the unshifted agentview "
                    "calibration (a probe of the world tokens' input)")
     p.add_argument("--latency", action="store_true", help="time one action chunk against pi05 and stop")
@@ -574,8 +586,8 @@ def main(argv=None):
         print(markdown(readout_error(policy.to(args.device), tasks)))
     policy = policy.deploy().to(args.device)
     if args.probe:
-        print(markdown([{"shift": k, "stem change": a, "backbone change": b}
-                        for k, (a, b) in feature_change(policy, tasks=tasks).items()]))
+        print(markdown([{"shift": k, "stem change": a, "backbone change": b, "first path change (cm)": c}
+                        for k, (a, b, c) in feature_change(policy, tasks=tasks).items()]))
         if tasks > 1:
             print(markdown(instruction_swap(policy, tasks)))
         return 0
