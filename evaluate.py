@@ -404,30 +404,38 @@ def feature_change(policy, shifts=("camera", "light", "background"), episodes=20
     """How far a shift moves the policy, on the first frame of the same validation seeds (same layout and state),
     levels 1-5 in turn: the relative change |f(shifted) - f(standard)| / |f(standard)| of the stem's output and of
     the backbone's output (image and word tokens), and how far the first action chunk's gripper path (summed xyz
-    displacement, same flow noise) moves, in cm, where the right path does not move at all. Returns
-    {shift: (stem, backbone, path)}, and under "flow noise" the path's change under a second noise draw, for scale."""
+    displacement, same flow noise) moves, in cm, where the right path does not move at all: with the shifted
+    prefix, and with the standard prefix but the world tokens' K/V of the shifted one (the part that reaches the
+    expert through them; 0 for pi05). Returns {shift: (stem, backbone, path, path through the world tokens)}, and
+    under "flow noise" the path's change under a second noise draw alone, for scale."""
     env, policy = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval()
     device = next(policy.parameters()).device
     gen = torch.Generator().manual_seed(seed)
     noise = torch.randn(2, episodes, policy.cfg.chunk, policy.cfg.action_dim, generator=gen)  # (2, E, H_a, A)
+    n_world = policy.cfg.n_state_tokens + policy.cfg.n_pred_tokens if policy.world is not None else 0
 
-    def features(shift, draw=0):
+    def encode(shift):
         obs = [env.reset(seed=seed + i, options={"shift": shift, "level": LEVELS[i % len(LEVELS)]})[0]
                for i in range(episodes)]
         batch = obs_to_batch(obs, device)
         with torch.no_grad():
-            prefix = policy.encode(batch)
-            path = policy.sample_actions(batch, noise[draw].to(device))[:, :, :3].sum(1)  # (E, 3) m
-        return prefix.img_feat.flatten(1), prefix.h_vl.flatten(1), path  # (E, V*c*f*f), (E, L*d), (E, 3)
+            return batch, policy.encode(batch)
 
-    base = features("standard")
+    def path(batch, prefix, draw=0):  # (E, 3) metres
+        return policy.sample_actions(batch, noise[draw].to(device), prefix=prefix)[:, :, :3].sum(1)
+
+    batch0, p0 = encode("standard")
+    base, split = path(batch0, p0), p0.mask.shape[1] - n_world  # the world tokens are the prefix's last keys
     rel = lambda a, b: float(((a - b).norm(dim=1) / b.norm(dim=1)).mean())  # noqa: E731
-    cm = lambda a, b: float((a - b).norm(dim=1).mean() * 100)  # noqa: E731
+    cm = lambda x: float((x - base).norm(dim=1).mean() * 100)  # noqa: E731
     change = {}
     for shift in shifts:
-        stem, backbone, path = features(shift)
-        change[shift] = (rel(stem, base[0]), rel(backbone, base[1]), cm(path, base[2]))
-    change["flow noise"] = (0.0, 0.0, cm(features("standard", draw=1)[2], base[2]))
+        batch, p = encode(shift)
+        world_kv = [tuple(torch.cat([x0[:, :, :split], x[:, :, split:]], 2) for x0, x in zip(kv0, kv))
+                    for kv0, kv in zip(p0.kv, p.kv)]  # per layer (k, v), (E, h, Lp, hd)
+        change[shift] = (rel(p.img_feat.flatten(1), p0.img_feat.flatten(1)), rel(p.h_vl.flatten(1), p0.h_vl.flatten(1)),
+                         cm(path(batch, p)), cm(path(batch0, p0._replace(kv=world_kv))))
+    change["flow noise"] = (0.0, 0.0, cm(path(batch0, p0, draw=1)), 0.0)
     return change
 
 
@@ -586,8 +594,9 @@ def main(argv=None):
         print(markdown(readout_error(policy.to(args.device), tasks)))
     policy = policy.deploy().to(args.device)
     if args.probe:
-        print(markdown([{"shift": k, "stem change": a, "backbone change": b, "first path change (cm)": c}
-                        for k, (a, b, c) in feature_change(policy, tasks=tasks).items()]))
+        print(markdown([{"shift": k, "stem change": a, "backbone change": b, "first path change (cm)": c,
+                         "through the world tokens (cm)": w}
+                        for k, (a, b, c, w) in feature_change(policy, tasks=tasks).items()]))
         if tasks > 1:
             print(markdown(instruction_swap(policy, tasks)))
         return 0

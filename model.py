@@ -517,10 +517,11 @@ class Policy(nn.Module):
         return self.head(h_s, h_p, prefix.img_feat[rows], obs["K"][rows], obs["viewmat"][rows])
 
     @torch.no_grad()
-    def sample_actions(self, obs, noise=None, num_steps=None):
-        """Euler integration of the flow from t = 1 (noise) to t = 0 over the cached prefix; raw-unit actions."""
+    def sample_actions(self, obs, noise=None, num_steps=None, prefix=None):
+        """Euler integration of the flow from t = 1 (noise) to t = 0 over the cached prefix; raw-unit actions.
+        prefix: encode(obs) when already computed (a probe may edit its K/V)."""
         num_steps = num_steps or self.cfg.flow_steps
-        prefix = self.encode(obs)  # prefix K/V computed once, reused by every step
+        prefix = self.encode(obs) if prefix is None else prefix  # prefix K/V computed once, reused by every step
         B = obs["state"].shape[0]
         x = torch.randn(B, self.cfg.chunk, self.cfg.action_dim, device=obs["state"].device) if noise is None else noise
         for i in range(num_steps):

@@ -1689,9 +1689,10 @@ def test_nominal_camera_probe_tells_the_policy_the_unshifted_calibration(tiny_ru
 def test_feature_change_is_zero_without_a_shift_and_positive_with_one(tiny_run):
     _, out = tiny_run
     policy = model.Policy.from_checkpoint(model.load_checkpoint(os.path.join(out, "ckpt.pt"))).deploy()
-    change = evaluate.feature_change(policy, shifts=("standard", "background"), episodes=2)
-    assert change["standard"] == (0.0, 0.0, 0.0) and min(change["background"]) > 0
-    assert change["flow noise"][:2] == (0.0, 0.0) and change["flow noise"][2] > 0
+    change = evaluate.feature_change(policy, shifts=("standard", "background", "camera"), episodes=2)
+    assert change["standard"] == (0.0, 0.0, 0.0, 0.0) and min(change["background"][:3]) > 0
+    assert change["camera"][3] > 0  # the rays of the shifted camera reach the expert through the world tokens
+    assert change["flow noise"][2] > 0 and change["flow noise"][:2] + change["flow noise"][3:] == (0.0, 0.0, 0.0)
 
 
 def test_visualize_and_probe_print_their_tables(tiny_run, tmp_path, monkeypatch, capsys):
