@@ -402,12 +402,12 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, data_dir="data/wor
 
 def feature_change(policy, shifts=("camera", "light", "background"), episodes=20, seed=VAL_SEED, tasks=1):
     """How far a shift moves the policy, on the first frame of the same validation seeds (same layout and state),
-    levels 1-5 in turn: the relative change |f(shifted) - f(standard)| / |f(standard)| of the stem's output and of
-    the backbone's output (image and word tokens), and how far the first action chunk's gripper path (summed xyz
-    displacement, same flow noise) moves, in cm, where the right path does not move at all: with the shifted
-    prefix, and with the standard prefix but the world tokens' K/V of the shifted one (the part that reaches the
-    expert through them; 0 for pi05). Returns {shift: (stem, backbone, path, path through the world tokens)}, and
-    under "flow noise" the path's change under a second noise draw alone, for scale."""
+    levels 1-5 in turn. Stem and backbone change: |f(shifted) - f(standard)| / |f(standard)| of the stem's output
+    and of the backbone's output (image and word tokens). Path change: how far the first action chunk's gripper
+    path (its actions' xyz, clipped as sim.step clips them, summed; same flow noise) moves, in cm; camera, light
+    and background leave the right path where it is. World-token path: the same with the standard prefix but the
+    world tokens' own K/V from the shifted frame (their direct path to the expert; 0 for pi05). Returns
+    {shift: {measure: value}}, and under "flow noise" the path's change under a second noise draw alone, for scale."""
     env, policy = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval()
     device = next(policy.parameters()).device
     gen = torch.Generator().manual_seed(seed)
@@ -422,7 +422,8 @@ def feature_change(policy, shifts=("camera", "light", "background"), episodes=20
             return batch, policy.encode(batch)
 
     def path(batch, prefix, draw=0):  # (E, 3) metres
-        return policy.sample_actions(batch, noise[draw].to(device), prefix=prefix)[:, :, :3].sum(1)
+        actions = policy.sample_actions(batch, noise[draw].to(device), prefix=prefix)  # (E, H_a, A) raw units
+        return actions[:, :, :3].clamp(-sim.MAX_DELTA, sim.MAX_DELTA).sum(1)
 
     batch0, p0 = encode("standard")
     base, split = path(batch0, p0), p0.mask.shape[1] - n_world  # the world tokens are the prefix's last keys
@@ -433,9 +434,11 @@ def feature_change(policy, shifts=("camera", "light", "background"), episodes=20
         batch, p = encode(shift)
         world_kv = [tuple(torch.cat([x0[:, :, :split], x[:, :, split:]], 2) for x0, x in zip(kv0, kv))
                     for kv0, kv in zip(p0.kv, p.kv)]  # per layer (k, v), (E, h, Lp, hd)
-        change[shift] = (rel(p.img_feat.flatten(1), p0.img_feat.flatten(1)), rel(p.h_vl.flatten(1), p0.h_vl.flatten(1)),
-                         cm(path(batch, p)), cm(path(batch0, p0._replace(kv=world_kv))))
-    change["flow noise"] = (0.0, 0.0, cm(path(batch0, p0, draw=1)), 0.0)
+        change[shift] = {"stem change": rel(p.img_feat.flatten(1), p0.img_feat.flatten(1)),
+                         "backbone change": rel(p.h_vl.flatten(1), p0.h_vl.flatten(1)),
+                         "path change (cm)": cm(path(batch, p)),
+                         "world-token path (cm)": cm(path(batch0, p0._replace(kv=world_kv)))}
+    change["flow noise"] = {"path change (cm)": cm(path(batch0, p0, draw=1))}
     return change
 
 
@@ -594,9 +597,7 @@ def main(argv=None):
         print(markdown(readout_error(policy.to(args.device), tasks)))
     policy = policy.deploy().to(args.device)
     if args.probe:
-        print(markdown([{"shift": k, "stem change": a, "backbone change": b, "first path change (cm)": c,
-                         "through the world tokens (cm)": w}
-                        for k, (a, b, c, w) in feature_change(policy, tasks=tasks).items()]))
+        print(markdown([{"shift": k, **v} for k, v in feature_change(policy, tasks=tasks).items()]))
         if tasks > 1:
             print(markdown(instruction_swap(policy, tasks)))
         return 0

@@ -1690,9 +1690,13 @@ def test_feature_change_is_zero_without_a_shift_and_positive_with_one(tiny_run):
     _, out = tiny_run
     policy = model.Policy.from_checkpoint(model.load_checkpoint(os.path.join(out, "ckpt.pt"))).deploy()
     change = evaluate.feature_change(policy, shifts=("standard", "background", "camera"), episodes=2)
-    assert change["standard"] == (0.0, 0.0, 0.0, 0.0) and min(change["background"][:3]) > 0
-    assert change["camera"][3] > 0  # the rays of the shifted camera reach the expert through the world tokens
-    assert change["flow noise"][2] > 0 and change["flow noise"][:2] + change["flow noise"][3:] == (0.0, 0.0, 0.0)
+    assert set(change["standard"].values()) == {0.0}
+    assert min(change["background"][k] for k in ("stem change", "backbone change", "path change (cm)")) > 0
+    assert change["flow noise"]["path change (cm)"] > 0
+    # one layer: the world tokens' K/V are their inputs, which the rays of the shifted camera change, the
+    # background does not
+    world = "world-token path (cm)"
+    assert change["camera"][world] > 0 and change["background"][world] == 0
 
 
 def test_visualize_and_probe_print_their_tables(tiny_run, tmp_path, monkeypatch, capsys):
@@ -1715,7 +1719,7 @@ def test_gradient_norms_show_which_term_reaches_which_part(tiny_run):
     col = {g: i for i, (g, _) in enumerate(train.GROUPS)}
     assert rows["act"][col["head"]] == 0 and rows["act"][col["expert"]] > 0
     assert all(v[col["expert"]] == 0 and v[col["head"]] > 0 for k, v in rows.items() if k != "act")
-    assert rows["cur_rgb"][col["stem"]] > 0                  # through the geometry, sg[f^img] notwithstanding
+    assert rows["cur_rgb"][col["stem change"]] > 0                  # through the geometry, sg[f^img] notwithstanding
 
 
 @pytest.mark.parametrize("tasks, episodes", [(1, 5), (4, 15)])
