@@ -1719,7 +1719,7 @@ def test_gradient_norms_show_which_term_reaches_which_part(tiny_run):
     col = {g: i for i, (g, _) in enumerate(train.GROUPS)}
     assert rows["act"][col["head"]] == 0 and rows["act"][col["expert"]] > 0
     assert all(v[col["expert"]] == 0 and v[col["head"]] > 0 for k, v in rows.items() if k != "act")
-    assert rows["cur_rgb"][col["stem change"]] > 0                  # through the geometry, sg[f^img] notwithstanding
+    assert rows["cur_rgb"][col["stem"]] > 0                  # through the geometry, sg[f^img] notwithstanding
 
 
 @pytest.mark.parametrize("tasks, episodes", [(1, 5), (4, 15)])
