@@ -53,6 +53,7 @@ class ModelConfig:
     detach_image_features: bool = True  # sg[f^img] too: the head's colours do not train the policy's stem
     fine_image_features: bool = True  # f^img is the stem's map at the field's resolution, not its token grid
     camera_frame_rays: bool = False  # state tokens' rays in the agentview's own frame: blind to its pose
+    world_reads_sg: bool = False    # a probe, not the paper: world tokens read the image/word K/V through sg
     target_readout: bool = False    # the words predict where the named object and plate are (a grounding loss)
     depth_min: float = 0.05         # metres, lower end of the bounded depth activation
     depth_max: float = 2.0          # metres, upper end of the bounded depth activation
@@ -190,9 +191,10 @@ class Block(nn.Module):
                                  nn.Linear(cfg.mlp_ratio * width, width))
         self.mod = nn.Linear(width, 6 * width) if adaptive else None
 
-    def forward(self, x, mask, cond=None, prefix_kv=None, out=None):
+    def forward(self, x, mask, cond=None, prefix_kv=None, out=None, sg_tail=0):
         """x (B, L, width) -> (B, L, width) and this layer's (k, v). out = (rows, n): compute the output only for
-        the last n tokens of the samples rows, (len(rows), n, width); the keys and values stay whole."""
+        the last n tokens of the samples rows, (len(rows), n, width); the keys and values stay whole. sg_tail:
+        the last sg_tail tokens attend to the others through a stop-gradient (the same values forward)."""
         s1, b1, g1, s2, b2, g2 = (0, 0, 1, 0, 0, 1) if self.mod is None else self.mod(cond)[:, None].chunk(6, -1)
         qkv = self.qkv(self.norm1(x) * (1 + s1) + b1).unflatten(-1, (3, self.n_heads, -1))  # (B, L, 3, h, hd)
         q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (B, h, L, hd)
@@ -205,7 +207,14 @@ class Block(nn.Module):
                 return x, kv
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)  # (B, h, Lp + L, hd)
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (B, h, L, hd)
+        m = mask[:, None, None, :]
+        if sg_tail:  # the last sg_tail queries (world tokens) read the other tokens' keys and values through sg
+            cut, n = q.shape[2] - sg_tail, k.shape[2] - sg_tail
+            ks, vs = (torch.cat([t[:, :, :n].detach(), t[:, :, n:]], 2) for t in (k, v))
+            a = F.scaled_dot_product_attention(q[:, :, cut:], ks, vs, attn_mask=m)  # (B, h, sg_tail, hd)
+            a = a if cut == 0 else torch.cat([F.scaled_dot_product_attention(q[:, :, :cut], k, v, attn_mask=m), a], 2)
+        else:
+            a = F.scaled_dot_product_attention(q, k, v, attn_mask=m)  # (B, h, L, hd)
         x = x + g1 * self.proj(a.transpose(1, 2).flatten(2))
         x = x + g2 * self.mlp(self.norm2(x) * (1 + s2) + b2)
         return x, kv
@@ -233,6 +242,7 @@ class Backbone(nn.Module):
         self.text_pos = nn.Parameter(torch.randn(cfg.max_text_len, d) * cfg.init_std)
         self.layers = nn.ModuleList(Block(cfg, d, adaptive=False) for _ in range(cfg.n_layers))
         self.norm = nn.RMSNorm(d)
+        self.world_reads_sg = cfg.world_reads_sg
 
     def forward(self, rgb, ids, text_mask, world=None, out_rows=None):
         """Returns the final hidden states (B, Lp, d), the per-layer K/V, the key mask, f^img and the
@@ -251,12 +261,13 @@ class Backbone(nn.Module):
             mask.append(torch.ones(B, world.shape[1], dtype=torch.bool, device=rgb.device))
         x, mask = torch.cat(x, 1), torch.cat(mask, 1)  # (B, Lp, d), (B, Lp)
         kv, real = [], text_mask[..., None].to(rgb.dtype)  # (B, L, 1)
+        sg = world.shape[1] if world is not None and self.world_reads_sg else 0
         for i, block in enumerate(self.layers[:-1]):
-            x, kv_l = block(x, mask)
+            x, kv_l = block(x, mask, sg_tail=sg)
             kv.append(kv_l)  # bidirectional over the prefix
         text = (x[:, words] * real).sum(1) / real.sum(1).clamp(min=1)  # (B, d) the words entering the last layer
         out = (out_rows, world.shape[1] if world is not None else 0) if out_rows is not None else None
-        x, kv_l = self.layers[-1](x, mask, out=out)
+        x, kv_l = self.layers[-1](x, mask, out=out, sg_tail=sg)
         f_img = mid.unflatten(0, (B, V)) if self.fine_end else feat  # (B, V, c, f, f) or (B, V, d, g, g)
         return self.norm(x), kv + [kv_l], mask, f_img, text
 

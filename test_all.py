@@ -1136,6 +1136,29 @@ def test_camera_frame_rays_make_the_world_tokens_blind_to_the_camera_pose():
     assert not torch.equal(policy.world(wider, batch["viewmat"]), a)
 
 
+def test_world_reads_sg_keeps_the_forward_and_cuts_the_world_tokens_gradient_into_the_image():
+    """world_reads_sg: the same prefix, the world tokens' outputs carry no gradient into the image (their route
+    into the image features is cut), and the image tokens' own keys still do."""
+    plain, cut = make_policy(tiny_cfg("full")), make_policy(tiny_cfg("full", world_reads_sg=True))
+    cut.load_state_dict(plain.state_dict())
+    batch = make_batch(plain.cfg)
+    n_img = 2 * (plain.cfg.image_size // 4) ** 2
+    outs = []
+    for policy, reaches in ((plain, True), (cut, False)):
+        rgb = batch["rgb"].clone().requires_grad_()
+        p = policy.encode({**batch, "rgb": rgb})
+        outs.append(torch.cat([p.h_s, p.h_p], 1))
+        g_world, = torch.autograd.grad(outs[-1].sum(), rgb, retain_graph=True, allow_unused=True)
+        assert (g_world is not None and g_world.abs().sum() > 0) == reaches
+        g_img, = torch.autograd.grad(p.kv[-1][0][:, :, :n_img].sum(), rgb)
+        assert g_img.abs().sum() > 0
+    assert torch.allclose(outs[0], outs[1], atol=1e-6)
+    torch.manual_seed(1)
+    w_plain = plain(batch)["world"]["sh"]
+    torch.manual_seed(1)
+    assert torch.allclose(w_plain, cut(batch)["world"]["sh"], atol=1e-5)  # the training path (out_rows) too
+
+
 def test_pi05_has_no_world_tokens_and_ignores_calibration():
     cfg = tiny_cfg("pi05")
     policy, batch = make_policy(cfg), make_batch(cfg)

@@ -84,7 +84,7 @@ TINY = {"episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch":
 NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every")
 HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "detach_image_features",
              "fine_image_features", "field_size", "field_dim", "depth_min", "depth_max", "scale_log_range")
-TOKENS_ONLY = ("camera_frame_rays", "n_state_tokens", "n_pred_tokens", "horizons")
+TOKENS_ONLY = ("camera_frame_rays", "world_reads_sg", "n_state_tokens", "n_pred_tokens", "horizons")
 
 
 def collect_demos(cfg, episodes=None, verbose=False):
