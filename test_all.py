@@ -1143,16 +1143,19 @@ def test_world_reads_sg_keeps_the_forward_and_cuts_the_world_tokens_gradient_int
     cut.load_state_dict(plain.state_dict())
     batch = make_batch(plain.cfg)
     n_img = 2 * (plain.cfg.image_size // 4) ** 2
-    outs = []
+    outs, g_imgs = [], []
     for policy, reaches in ((plain, True), (cut, False)):
         rgb = batch["rgb"].clone().requires_grad_()
         p = policy.encode({**batch, "rgb": rgb})
         outs.append(torch.cat([p.h_s, p.h_p], 1))
-        g_world, = torch.autograd.grad(outs[-1].sum(), rgb, retain_graph=True, allow_unused=True)
-        assert (g_world is not None and g_world.abs().sum() > 0) == reaches
-        g_img, = torch.autograd.grad(p.kv[-1][0][:, :, :n_img].sum(), rgb)
-        assert g_img.abs().sum() > 0
+        for world_out in (outs[-1], p.kv[-1][1][:, :, n_img + plain.cfg.max_text_len:]):  # outputs; L_act's K/V
+            g, = torch.autograd.grad(world_out.sum(), rgb, retain_graph=True, allow_unused=True)
+            assert (g is not None and g.abs().sum() > 0) == reaches
+        g_imgs.append(torch.autograd.grad(p.kv[-1][0][:, :, :n_img].sum(), rgb)[0])
     assert torch.allclose(outs[0], outs[1], atol=1e-6)
+    # 2 layers: the image keys of the last layer see the first layer's world K/V, which never depend on the image,
+    # so their gradient into the image is the same with and without the cut (the image rows are not cut)
+    assert g_imgs[0].abs().sum() > 0 and torch.allclose(g_imgs[0], g_imgs[1], atol=1e-6)
     torch.manual_seed(1)
     w_plain = plain(batch)["world"]["sh"]
     torch.manual_seed(1)
