@@ -209,8 +209,8 @@ class Block(nn.Module):
             k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)  # (B, h, Lp + L, hd)
         m = mask[:, None, None, :]
         if sg_tail:  # the last sg_tail queries (world tokens) read the other tokens' keys and values through sg
-            cut, n = q.shape[2] - sg_tail, k.shape[2] - sg_tail
-            ks, vs = (torch.cat([t[:, :, :n].detach(), t[:, :, n:]], 2) for t in (k, v))
+            cut, n_other = q.shape[2] - sg_tail, k.shape[2] - sg_tail
+            ks, vs = (torch.cat([t[:, :, :n_other].detach(), t[:, :, n_other:]], 2) for t in (k, v))
             a = F.scaled_dot_product_attention(q[:, :, cut:], ks, vs, attn_mask=m)  # (B, h, sg_tail, hd)
             a = a if cut == 0 else torch.cat([F.scaled_dot_product_attention(q[:, :, :cut], k, v, attn_mask=m), a], 2)
         else:

@@ -1142,13 +1142,15 @@ def test_world_reads_sg_keeps_the_forward_and_cuts_the_world_tokens_gradient_int
     plain, cut = make_policy(tiny_cfg("full")), make_policy(tiny_cfg("full", world_reads_sg=True))
     cut.load_state_dict(plain.state_dict())
     batch = make_batch(plain.cfg)
-    n_img = 2 * (plain.cfg.image_size // 4) ** 2
+    cfg = plain.cfg
+    n_img = cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2  # the prefix's first keys
+    n_world = cfg.n_state_tokens + cfg.n_pred_tokens                      # its last keys
     outs, g_imgs = [], []
     for policy, reaches in ((plain, True), (cut, False)):
         rgb = batch["rgb"].clone().requires_grad_()
         p = policy.encode({**batch, "rgb": rgb})
         outs.append(torch.cat([p.h_s, p.h_p], 1))
-        for world_out in (outs[-1], p.kv[-1][1][:, :, n_img + plain.cfg.max_text_len:]):  # outputs; L_act's K/V
+        for world_out in (outs[-1], p.kv[-1][1][:, :, -n_world:]):  # outputs; L_act's K/V
             g, = torch.autograd.grad(world_out.sum(), rgb, retain_graph=True, allow_unused=True)
             assert (g is not None and g.abs().sum() > 0) == reaches
         g_imgs.append(torch.autograd.grad(p.kv[-1][0][:, :, :n_img].sum(), rgb)[0])
