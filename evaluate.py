@@ -290,8 +290,9 @@ def latency(policy, pi05_ckpt):
 def report_meta(ckpt, path):
     """What a report records of the checkpoint it evaluated; compare() groups reports by "run", the variant plus
     what the run changed of the default recipe (train.run_label)."""
-    return {"variant": ckpt["model_config"]["variant"], "run": ckpt["run"], "ckpt": path,
-            "train_seed": ckpt["train_config"]["seed"], "train_steps": ckpt["step"]}
+    tc = ckpt["train_config"]
+    return {"variant": ckpt["model_config"]["variant"], "run": ckpt["run"], "ckpt": path, "train_seed": tc["seed"],
+            "train_steps": ckpt["step"], "base_sha256": None if tc["from_scratch"] else tc["base_sha256"]}
 
 
 def world_figure(policy, path, seed=VAL_SEED, t=20):
@@ -525,7 +526,7 @@ def main(argv=None):
     p.add_argument("--shift", default="standard", help=f"one of {', '.join(sim.SHIFTS)}, or all")
     p.add_argument("--ckpt", default="runs/full/ckpt.pt", help="checkpoint written by train.py")
     p.add_argument("--expert", action="store_true", help="evaluate the scripted expert instead of a checkpoint")
-    p.add_argument("--tasks", type=int, default=1, help=f"the expert's scene: tasks 1..{len(sim.TASKS)} (a "
+    p.add_argument("--tasks", type=int, default=len(sim.TASKS), help=f"the expert's scene: tasks 1..{len(sim.TASKS)} (a "
                    "checkpoint is evaluated on the tasks it was trained on)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per condition, spread over the levels")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help=f"first episode seed (validation: {VAL_SEED})")
@@ -572,7 +573,7 @@ def main(argv=None):
     tag = f"eval_{args.shift}" + (f"_l{args.level}" if args.level else "")
     if args.expert and (args.visualize or args.latency):
         p.error("--expert evaluates the scripted expert; --visualize and --latency need a checkpoint")
-    if args.tasks != 1 and not args.expert:
+    if args.tasks != len(sim.TASKS) and not args.expert:
         p.error("--tasks sets the expert's scene; a checkpoint is evaluated on the tasks it was trained on")
     if args.expert:
         out = args.out or os.path.join("runs", "expert", tag)

@@ -86,7 +86,9 @@ class ModelConfig:
                 raise ValueError(rule)
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if type(value) in (int, float) and not (math.isfinite(value) and value > 0):
+            if type(value) is int and value <= 0:
+                raise ValueError(f"{f.name} must be an integer > 0, got {value}")
+            if type(value) is float and not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{f.name} must be a finite number > 0, got {value}")
         if not (self.depth_min < self.depth_max and self.time_eps < 1 and self.min_period < self.max_period):
             raise ValueError("need depth_min < depth_max, time_eps < 1 and min_period < max_period")

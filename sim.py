@@ -45,7 +45,7 @@ CONFOUNDERS = [("sphere", "0.02", "0.9 0.8 0.1 1"), ("box", "0.015 0.03 0.02", "
 # first two ask "which object", all four also "which plate".
 TASKS = (("red cube", "pink plate"), ("blue cylinder", "pink plate"), ("red cube", "green plate"),
          ("blue cylinder", "green plate"))
-DEMO_FORMAT = "pickplace-demo/4"  # stored in every demo file; a cache of another format is collected again
+DEMO_FORMAT = "pickplace-demo/5"  # stored in every demo file; a cache of another format is collected again
 PLATE_RADIUS, PLATE_HALF_H, OBJ_HALF = 0.05, 0.004, 0.02
 # Train-time layout region (x range, y range) in metres; the layout shift displaces the task out of it.
 OBJ_REGION = ((-0.14, 0.14), (-0.16, -0.04))
@@ -189,8 +189,8 @@ class RGBDRenderer:
             self.context = None
             self.gl.free()
 
-    def __del__(self):
-        if not sys.is_finalizing():                                      # EGL is gone at interpreter exit
+    def __del__(self, is_finalizing=sys.is_finalizing):                  # bound now: at exit sys may be None
+        if not is_finalizing():                                          # EGL is gone at interpreter exit
             self.close()
 
     def _pass(self, data, cam_id, segmentation):
@@ -301,14 +301,18 @@ class PickPlaceEnv:
 
     # ---------------------------------------------------------------- reset: sample a layout and a shift
     def reset(self, seed=None, options=None):
-        """options: {"shift": ..., "level": ...} to change them for this and later episodes; seed None: a random one."""
+        """options: {"shift": ..., "level": ...} to change them for this and later episodes, {"task": i} to take
+        TASKS[i] for this episode instead of the seed's draw; seed None: a random one."""
         options, seed = options or {}, seed if seed is not None else int(np.random.default_rng().integers(2**31))
         self._configure(options.get("shift", self.shift), options.get("level", self.level))
         # Four streams: the layout draws from rng, the shift from shift_rng, the training jitter and the task from
         # their own ([seed, 2] is collect's action noise), so a seed gives the same task and layout under every
         # shift and the conditions compare episode by episode.
         self.shift_rng, jitter_rng = np.random.default_rng([seed, 1]), np.random.default_rng([seed, 3])
-        self.task = self.tasks[np.random.default_rng([seed, 4]).integers(len(self.tasks))]
+        task = options.get("task", np.random.default_rng([seed, 4]).integers(len(self.tasks)))
+        if not (isinstance(task, (int, np.integer)) and 0 <= task < len(self.tasks)):
+            raise ValueError(f"task must be an integer in 0..{len(self.tasks) - 1} (this scene's tasks), got {task!r}")
+        self.task = self.tasks[task]
         for _ in range(100):                                             # until the task is in view: the same
             self.rng = np.random.default_rng(seed)                       # layout draws, new shift draws
             self._sample(jitter_rng)
@@ -619,7 +623,7 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
     """Run the expert (executing its action plus Gaussian noise, storing the clean action, DART style) and cache
     one npz per successful episode under out_dir. Returns the list of episode files. Seeds seed, seed+1, ...
     camera_jitter: the agentview jitters by CAMERA_JITTER between episodes (False: LIBERO's fixed camera).
-    tasks: each episode draws its task from TASKS[:tasks].
+    tasks: the episode of seed s does TASKS[s % tasks], so 50 * tasks episodes give 50 demos a task, as in LIBERO.
 
     Per step t (T steps): rgb (T,V,H,W,3) uint8, depth (T,V,H,W) float32 m, valid (T,V,H,W) bool, seg (T,V,H,W)
     int16 body id (-1 none), K (T,V,3,3), viewmat (T,V,4,4), state (T,4), action (T,4), poses (T,nbody,7)
@@ -635,7 +639,7 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
         if os.path.exists(path) and _demo_format(path) == fmt:
             files.append(path)
             continue
-        obs, _ = env.reset(seed=seed + ep)
+        obs, _ = env.reset(seed=seed + ep, options={"task": (seed + ep) % tasks})
         obs = env._obs(segmentation=True)
         noise_rng = np.random.default_rng([seed + ep, 2])                # per episode: caching never shifts it
         steps, done = [], False

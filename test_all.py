@@ -3,6 +3,7 @@
 import dataclasses
 import functools
 import glob
+import hashlib
 import json
 import math
 import os
@@ -276,9 +277,11 @@ def test_tasks_are_drawn_per_episode_and_named_by_the_instruction(tmp_path):
         obj, plate = info["task"]
         assert info["instruction"] == f"put the {obj} on the {plate}"
         assert run_expert(env, seed) and env.outcome() == "success"
-    files = sim.collect(4, seed=0, out_dir=str(tmp_path), tasks=4, verbose=False)
-    for f, ep in zip(files, sim.load_demos(files)):
-        env.reset(seed=int(f[-10:-4]))
+    files = sim.collect(4, seed=1, out_dir=str(tmp_path), tasks=4, verbose=False)
+    for f, ep in zip(files, sim.load_demos(files)):                 # demo seed s does TASKS[s % 4]: 50 a task
+        seed = int(f[-10:-4])
+        env.reset(seed=seed, options={"task": seed % 4})
+        assert str(ep["instruction"]) == env.instruction == "put the {} on the {}".format(*sim.TASKS[seed % 4])
         ids = [env.model.body(n).id for n in env.task]
         assert ep["target"].shape == (len(ep["state"]), 2, 3)
         assert np.allclose(ep["target"], ep["poses"][:, ids, :3])    # the named object's and plate's positions
@@ -287,6 +290,8 @@ def test_tasks_are_drawn_per_episode_and_named_by_the_instruction(tmp_path):
         layout.reset(seed=evaluate.VAL_SEED + i, options={"level": 1 + i % 5})
     with pytest.raises(ValueError, match="tasks must be an integer in 1..4"):
         sim.PickPlaceEnv(tasks=5)
+    with pytest.raises(ValueError, match=r"task must be an integer in 0..1 \(this scene's tasks\), got 2"):
+        sim.PickPlaceEnv(tasks=2).reset(seed=0, options={"task": 2})
 
 
 def test_sim_bad_input():
@@ -1524,6 +1529,86 @@ def tiny_run(tmp_path_factory):
     return data, out
 
 
+@pytest.fixture(scope="module")
+def tiny_base(tmp_path_factory):
+    """Stage 1 at smoke size: (demo folder, base path, its SHA-256, fine-tuning flags that load it)."""
+    root = tmp_path_factory.mktemp("base")
+    data, path = str(root / "demos"), str(root / "base.pt")
+    train.main(["--make-base", "--tiny", "--n-layers", "2", "--data-dir", data, "--base", path,
+                "--out", str(root / "run"), "--eval-episodes", "0"])
+    sha = hashlib.sha256(open(path, "rb").read()).hexdigest()
+    return data, path, sha, ["--no-from-scratch", "--n-layers", "2", "--base", path, "--base-sha256", sha]
+
+
+def test_fine_tuning_starts_from_the_base_and_paired_arms_draw_the_same_batches(tiny_base, tmp_path, monkeypatch):
+    data, path, sha, flags = tiny_base
+    base = train.load_base(path, sha)
+    assert base["command"].startswith("python train.py --make-base") and "optimizer" not in base
+    assert base["model_config"]["variant"] == "pi05" and base["model_config"]["target_readout"]
+    for variant in model.VARIANTS:                                       # every arm fine-tunes the same base
+        policy = model.Policy(train.fine_tune_config(base, variant, {}))
+        fresh = train.load_base_weights(policy, base)
+        mine = policy.state_dict()
+        assert all(torch.equal(mine[k], v) for k, v in base["ema"].items() if k in mine)
+        assert all(k.startswith(("world.", "head.")) for k in fresh) and (variant == "pi05") == (not fresh)
+        assert not policy.cfg.target_readout and "backbone.stem.0.weight" in mine   # the read-out stays off
+    seen = {}
+    real = train.Demos.policy_batch
+
+    def spy(self, idx, rng, augment):
+        batch = real(self, idx, rng, augment)
+        seen.setdefault(run, []).append((idx.copy(), batch["rgb"].clone()))
+        return batch
+
+    monkeypatch.setattr(train.Demos, "policy_batch", spy)
+    noise, torch_randn = {}, torch.randn_like
+    for run in ("pi05", "full"):
+        monkeypatch.setattr(torch, "randn_like", lambda x, _r=run: noise.setdefault(_r, []).append(torch_randn(x))
+                            or noise[_r][-1])
+        train.main(tiny_args(data, str(tmp_path / run), "--variant", run, "--eval-episodes", "0", *flags))
+    assert len(seen["pi05"]) == len(seen["full"]) == train.TINY["steps"]
+    for (i0, r0), (i1, r1) in zip(seen["pi05"], seen["full"]):         # same samples, same augmentation
+        assert np.array_equal(i0, i1) and torch.equal(r0, r1)
+    assert all(torch.equal(a, b) for a, b in zip(noise["pi05"], noise["full"]))  # and the same flow noise
+    ckpt = model.load_checkpoint(str(tmp_path / "full" / "ckpt.pt"))
+    assert ckpt["train_config"]["base_sha256"] == sha and not ckpt["train_config"]["from_scratch"]
+    assert evaluate.report_meta(ckpt, "x")["base_sha256"] == sha
+
+
+def test_a_changed_truncated_or_misfit_base_is_refused_in_one_line(tiny_base, tmp_path, capsys):
+    data, path, sha, flags = tiny_base
+    blob = open(path, "rb").read()
+    changed = bytearray(blob)
+    changed[len(blob) // 2] ^= 1
+    for name, content in (("truncated.pt", blob[:len(blob) // 2]), ("changed.pt", bytes(changed))):
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(SystemExit) as e:
+            train.main(tiny_args(data, str(tmp_path / "run"), *flags, "--base", str(tmp_path / name)))
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and "changed or truncated" in err and len(err.strip().splitlines()) == 1, err
+    for more, message in ((["--base", str(tmp_path / "none.pt")], "no base at"),
+                          (["--d-model", "48"], "d_model is the base's (32)")):
+        with pytest.raises(SystemExit) as e:
+            train.main(tiny_args(data, str(tmp_path / "run"), *flags, *more))
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run").exists()                              # refused before any work
+    other = train.load_base(path, sha)
+    other["model_config"]["d_expert"] = 24                               # the architecture changed since
+    with pytest.raises(ValueError, match="re-make it with: python train.py --make-base"):
+        train.load_base_weights(model.Policy(train.fine_tune_config(other, "full", {})), other)
+
+
+def test_the_shipped_base_loads_into_this_code():
+    """The base in the repository fits today's ModelConfig and every variant; if the architecture changed, this
+    fails naming the command that re-makes it."""
+    assert os.path.getsize(train.BASE_PATH) <= 8 * 2 ** 20
+    base = train.load_base(train.BASE_PATH, train.BASE_SHA256)
+    assert base["command"].startswith(train.REMAKE_BASE) and base["step"] == train.BASE["steps"]
+    for variant in model.VARIANTS:
+        train.load_base_weights(model.Policy(train.fine_tune_config(base, variant, {})), base)
+
+
 def test_every_config_field_is_a_flag_and_tiny_is_a_preset():
     cfg, model_fields, w, _ = train.parse_args(["--render-size", "16", "--lambda-rgb", "0", "--d-model", "48",
                                                 "--horizons", "1", "2", "3", "4", "--lr", "3e-4"])
@@ -1592,8 +1677,8 @@ def test_run_label_names_what_a_run_changed_of_the_recipe():
     tokens_cfg = model.ModelConfig(variant="tokens", vocab=VOCAB, camera_frame_rays=True)
     assert train.run_label(dataclasses.replace(cfg, variant="tokens"), tokens_cfg, w) == "tokens (camera_frame_rays=True)"
     ground = model.ModelConfig(variant="pi05", vocab=VOCAB, target_readout=True)
-    assert train.run_label(dataclasses.replace(pi05, tasks=4), ground, dataclasses.replace(w, target=0.5)) == \
-        "pi05 lambda_target=0.5 (target_readout=True, tasks=4)"
+    assert train.run_label(dataclasses.replace(pi05, tasks=1), ground, dataclasses.replace(w, target=0.5)) == \
+        "pi05 lambda_target=0.5 (target_readout=True, tasks=1)"
     assert train.run_label(pi05, pi05_cfg, dataclasses.replace(w, target=0.5)) == "pi05"  # no readout: unread
 
 
@@ -1606,7 +1691,7 @@ def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
     eps = report["episodes"]
     assert len(eps) == 2 * len(sim.SHIFTS) and report["rates"]["overall"]["episodes"] == 14  # shifts only
     assert [e["level"] for e in eps if e["shift"] == "camera"] == [1, 2]   # episode i at level 1 + i % 5
-    assert all(e["task"] == list(sim.TASKS[0]) and e["outcome"] in sim.OUTCOMES for e in eps)
+    assert all(tuple(e["task"]) in sim.TASKS and e["outcome"] in sim.OUTCOMES for e in eps)
     assert all(os.path.getsize(tmp_path / f"{s}_{evaluate.EVAL_SEED}.mp4") > 0 for s in sim.SHIFTS)
 
 
@@ -1776,8 +1861,8 @@ def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypat
     cfg, fields_, w, _ = train.parse_args(tiny_args(data, str(tmp_path)))
     real, calls = train.Demos.policy_batch, []
 
-    def poisoned(self, idx, rng, pad, keep=0):
-        batch = real(self, idx, rng, pad, keep)
+    def poisoned(self, idx, rng, augment):
+        batch = real(self, idx, rng, augment)
         calls.append(1)
         if len(calls) == 3:
             batch["actions"] = batch["actions"] * float("nan")
@@ -1865,20 +1950,59 @@ def test_a_checkpoint_that_would_run_code_is_refused(tiny_run, tmp_path, capsys)
     assert marker.exists()                                                # the payload is real
 
 
-def test_augmentation_moves_the_principal_point_with_the_crop(demo, tmp_path):
-    files = sim.collect(2, seed=123, out_dir=str(tmp_path), verbose=False)
-    demos = train.Demos(files, 8, (2, 4, 6, 8), 16)
-    idx = np.arange(6)
-    plain = demos.policy_batch(idx, np.random.default_rng(0), 0)
-    aug = demos.policy_batch(idx, np.random.default_rng(0), 4, keep=2)
-    assert torch.equal(aug["rgb"][:2], plain["rgb"][:2]) and torch.equal(aug["K"][:2], plain["K"][:2])
-    shift = (plain["K"] - aug["K"])[2:, :, :2, 2]                         # (4, V, 2) content offset dx, dy
-    assert shift.abs().max() <= 4 and shift.abs().sum() > 0
-    for b in range(2, 6):                                                # the crop is that camera's image
-        for v in range(2):
-            dx, dy = (int(x) for x in shift[b - 2, v])
-            inner = aug["rgb"][b, v, :, 4:-4, 4:-4]
-            np.testing.assert_array_equal(inner, plain["rgb"][b, v, :, 4 + dy:60 + dy, 4 + dx:60 + dx])
+def _project(K, viewmat, X):
+    """(B, 3, 3), (B, 4, 4), (B, 3) world points -> (B, 2) pixel coordinates (pixel centres at j + 0.5)."""
+    cam = (viewmat[:, :3, :3] @ X[..., None])[..., 0] + viewmat[:, :3, 3]
+    pix = (K @ cam[..., None])[..., 0]
+    return pix[:, :2] / pix[:, 2:]
+
+
+def test_augmentation_crop_and_rotation_are_the_camera_it_returns(demo, monkeypatch):
+    """A blob drawn where a world point projects lands, after the agentview's crop-resize-rotate, where the
+    returned K and viewmat project that point; the wrist view keeps its image geometry and camera."""
+    monkeypatch.setitem(train.AUGMENT, "brightness", 0.0)                 # geometry alone
+    monkeypatch.setitem(train.AUGMENT, "contrast", 0.0)
+    monkeypatch.setitem(train.AUGMENT, "saturation", 0.0)
+    B, H = 16, 64
+    K = torch.from_numpy(np.stack([demo[0]["K"][0]] * B)).double()       # (B, V, 3, 3)
+    viewmat = torch.from_numpy(np.stack([demo[0]["viewmat"][0]] * B)).double()
+    X = torch.from_numpy(demo[0]["target"][0, 0]).double().expand(B, 3) + torch.randn(B, 3, dtype=torch.float64) * 0.03
+    p = _project(K[:, 0], viewmat[:, 0], X)                               # (B, 2) where the point is seen
+    jj, ii = torch.meshgrid(torch.arange(H) + 0.5, torch.arange(H) + 0.5, indexing="xy")
+    blob = torch.exp(-((jj - p[:, 0, None, None]) ** 2 + (ii - p[:, 1, None, None]) ** 2) / (2 * 2.0 ** 2))
+    rgb = blob[:, None, None].expand(B, 2, 3, H, H).float()              # (B, V, 3, H, W)
+    out, K2, view2 = train.augment_images(rgb, K.float(), viewmat.float(), np.random.default_rng(0))
+    w = out[:, 0, 0].double()                                            # (B, H, W)
+    centroid = torch.stack([(w * jj).sum((1, 2)), (w * ii).sum((1, 2))], -1) / w.sum((1, 2))[:, None]
+    expect = _project(K2[:, 0].double(), view2[:, 0].double(), X)
+    assert (centroid - expect).norm(dim=-1).max() < 0.05                  # pixels
+    assert (expect - p).norm(dim=-1).max() > 1                           # and the augmentation did move it
+    assert torch.allclose(out[:, 1], rgb[:, 1], atol=1e-6) and torch.equal(K2[:, 1], K[:, 1].float())
+    assert torch.equal(view2[:, 1], viewmat[:, 1].float())
+    assert torch.allclose(view2[:, 0, :3, :3] @ view2[:, 0, :3, :3].transpose(1, 2), torch.eye(3), atol=1e-6)
+
+
+def test_augmentation_colour_jitter_within_openpi_ranges(demo, monkeypatch):
+    """With no crop and no rotation the image geometry is the identity; brightness alone scales each image by
+    one factor in [0.7, 1.3]; saturation leaves grey pixels grey; the targets of the world stay the frames."""
+    monkeypatch.setitem(train.AUGMENT, "crop", 1.0)
+    monkeypatch.setitem(train.AUGMENT, "rotate_deg", 0.0)
+    for k in ("contrast", "saturation"):
+        monkeypatch.setitem(train.AUGMENT, k, 0.0)
+    rgb = torch.from_numpy(demo[0]["rgb"][:8]).permute(0, 1, 4, 2, 3).float() / 255 * 0.7  # below any clamp
+    K, viewmat = torch.from_numpy(demo[0]["K"][:8]), torch.from_numpy(demo[0]["viewmat"][:8])
+    out, K2, view2 = train.augment_images(rgb, K, viewmat, np.random.default_rng(1))
+    assert torch.allclose(K2, K) and torch.allclose(view2, viewmat, atol=1e-7)
+    ratio = out / rgb.clamp_min(1e-3)
+    lit = rgb > 0.05
+    per_image = torch.stack([ratio[b, v][lit[b, v]].median() for b in range(8) for v in range(2)])
+    assert per_image.min() >= 0.7 and per_image.max() <= 1.3 and per_image.std() > 0.02
+    assert torch.allclose(out, rgb * per_image.reshape(8, 2, 1, 1, 1), atol=1e-5)
+    monkeypatch.setitem(train.AUGMENT, "brightness", 0.0)
+    monkeypatch.setitem(train.AUGMENT, "saturation", 0.5)
+    grey = rgb.mean(2, keepdim=True).expand_as(rgb)
+    out, _, _ = train.augment_images(grey, K, viewmat, np.random.default_rng(2))
+    assert torch.allclose(out, grey, atol=1e-6)
 
 
 def test_wilson_interval():

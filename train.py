@@ -1,23 +1,34 @@
 """Train a GaussianDream++ policy: `python train.py` does the whole job on 2 CPU cores.
 
-1. collects expert demos into data/demos if they are missing (sim.collect),
-2. trains the `full` variant: L = L_act + lambda_cur L_cur + lambda_fut L_fut (losses.py), rendering only a
-   subset of the batch, the horizons and the views each step (the world terms stay exact, just subsampled),
-3. checkpoints atomically to runs/<variant>/ckpt.pt (resume with --resume),
-4. evaluates the deployed policy briefly and writes the decoded-world figure (evaluate.py).
+The paper's protocol has two stages, and this one training loop (`train`) serves both:
+- stage 1, run once and shipped (`python train.py --make-base`, the BASE preset): the pi05 architecture trained
+  from random weights on 800 pretraining demos, the stand-in for pi0.5's pretrained weights -> results/base/base.pt;
+- stage 2, the paper's training (`python train.py`): fine-tune that base on 50 demos a task. `full` adds the fresh
+  20 world tokens and the World Representation Head and trains L = L_act + lambda_cur L_cur + lambda_fut L_fut
+  (losses.py); `--variant pi05` fine-tunes the same base with L_act alone; every arm sees the same demos, steps,
+  augmentation and seed, so two arms differ only in what the paper changes.
+
+A run 1. collects expert demos into data/ if they are missing (sim.collect), 2. loads the base (load_base),
+3. trains, rendering only a subset of the batch, the horizons and the views each step (the world terms stay exact,
+just subsampled), 4. checkpoints atomically to runs/<variant>/ckpt.pt (resume with --resume), 5. evaluates the
+deployed policy briefly and writes the decoded-world figure (evaluate.py).
 
 Every field of TrainConfig, model.ModelConfig and losses.LossWeights (as --lambda-<term>) is a flag:
 
-    python train.py --variant pi05 --steps 3000 --out runs/pi05
+    python train.py --variant pi05 --out runs/pi05
     python train.py --lambda-rgb 0                # the no-rgb ablation
+    python train.py --from-scratch --tasks 1 --steps 6000 --lr 1e-3 --warmup 200   # one stage, no base
     python train.py --tiny                        # seconds: the smoke preset the tests use
     python train.py --bench                       # parameters and ms per training step of every variant
 """
 import argparse
+import hashlib
 import inspect
+import io
 import math
 import os
 import re
+import sys
 import time
 from dataclasses import asdict, dataclass, fields, replace
 
@@ -33,22 +44,32 @@ import model
 import sim
 
 
+BASE_PATH = "results/base/base.pt"
+BASE_SHA256 = ""  # of the shipped base: python train.py --make-base prints it
+BASE_FORMAT = "gaussiandream-pp-teaching-base/1"
+AUGMENT = {"crop": 0.95, "rotate_deg": 5.0,                     # agentview only, openpi's crop-resize-rotate
+           "brightness": 0.3, "contrast": 0.4, "saturation": 0.5}  # every view
+
+
 @dataclass
 class TrainConfig:
     variant: str = "full"        # model variant, the ablation row: pi05, tokens, current, uncoupled, coupled, full
-    episodes: int = 200          # expert demos (seeds data_seed ..)
+    base: str = BASE_PATH        # the pretrained base that stage 2 fine-tunes (load_base)
+    base_sha256: str = BASE_SHA256  # the base's recorded SHA-256: any other file is refused
+    from_scratch: bool = False   # random weights instead of the base (stage 1, and the one-stage findings)
+    episodes: int = 200          # expert demos (seeds data_seed ..), episode i doing task i % tasks: 50 a task
     data_seed: int = 0           # first demo seed; evaluation uses 1,000,000+ (test) and 2,000,000+ (validation)
     data_dir: str = ""           # demo cache (git-ignored); default data/demos[_fixed][_<n>tasks], see collect_demos
     camera_jitter: bool = True   # agentview jittered in the demos (sim.CAMERA_JITTER); off: LIBERO's fixed camera
-    tasks: int = 1               # the scene's tasks, sim.TASKS[:tasks], one drawn per episode (evaluation too)
-    steps: int = 6000            # optimiser steps
+    tasks: int = 4               # the scene's tasks, sim.TASKS[:tasks], chosen by the instruction (evaluation too)
+    steps: int = 2000            # optimiser steps
     batch_size: int = 32         # samples per optimiser step
-    lr: float = 1e-3             # AdamW peak learning rate, linear warmup then cosine decay to a tenth
-    warmup: int = 200            # warmup steps
+    lr: float = 3e-4             # AdamW peak learning rate, linear warmup then cosine decay to a tenth
+    warmup: int = 100            # warmup steps
     weight_decay: float = 0.01   # AdamW weight decay
     grad_clip: float = 1.0       # max gradient norm, of the policy and of the head each on its own
     ema: float = 0.999           # decay of the weight EMA used for evaluation
-    shift_pad: int = 4           # random-shift augmentation of the policy's images, pixels
+    augment: bool = True         # openpi's image augmentation of the policy's input (augment_images)
     render_batch: int = 4        # samples of the batch whose worlds are decoded and rendered each step
     render_horizons: int = 1     # horizon slots rendered each step (drawn at random)
     render_views: int = 1        # camera views rendered each step (drawn at random; the world is shared by both)
@@ -65,7 +86,7 @@ class TrainConfig:
             raise ValueError(f"variant must be one of {', '.join(model.VARIANTS)}, got {self.variant!r}")
         for name, lo, hi in (("episodes", 1, None), ("data_seed", 0, None), ("tasks", 1, len(sim.TASKS)),
                              ("steps", 1, None), ("batch_size", 1, None), ("warmup", 0, None),
-                             ("weight_decay", 0, None), ("ema", 0, 1), ("shift_pad", 0, None),
+                             ("weight_decay", 0, None), ("ema", 0, 1),
                              ("render_batch", 1, self.batch_size), ("render_horizons", 1, None),
                              ("render_views", 1, None), ("render_size", 1, None), ("seed", 0, None),
                              ("eval_episodes", 0, None), ("ckpt_every", 1, None), ("log_every", 0, None)):
@@ -78,10 +99,16 @@ class TrainConfig:
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
 
 
-TINY = {"episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2, "render_horizons": 2,
+# Stage 1, `--make-base`: the pi05 architecture from random weights, with the grounding read-out (a stand-in for
+# the referring and detection tasks of PaliGemma's pretraining; not in the paper), on pretraining demos of the
+# same scene whose seeds (500,000+) no fine-tuning demo or evaluation episode uses.
+BASE = {"variant": "pi05", "from_scratch": True, "target_readout": True, "episodes": 800, "data_seed": 500_000,
+        "steps": 12000, "lr": 1e-3, "warmup": 200, "eval_episodes": 0, "out": "runs/base"}
+TINY = {"from_scratch": True, "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2, "render_horizons": 2,
         "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0,                       # TrainConfig
         "d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # model.ModelConfig
-NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every")
+NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every", "base",
+              "base_sha256")
 HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "detach_image_features",
              "fine_image_features", "field_size", "field_dim", "depth_min", "depth_max", "scale_log_range")
 TOKENS_ONLY = ("camera_frame_rays", "world_reads_sg", "n_state_tokens", "n_pred_tokens", "horizons")
@@ -144,20 +171,19 @@ class Demos:
         std = lambda x: np.maximum(x.std(0), 1e-3)                       # noqa: E731
         return [torch.tensor(v, dtype=torch.float32) for v in (s.mean(0), std(s), a.mean(0), std(a))]
 
-    def policy_batch(self, idx, rng, pad, keep=0):
-        """Policy inputs for steps idx; all but the first `keep` samples (those whose worlds are rendered against
-        pixel-aligned targets) get the random-shift augmentation, with K shifted to match (the crop is a camera
-        whose principal point moved), so the calibrated world-token embeddings stay true."""
+    def policy_batch(self, idx, rng, augment):
+        """Policy inputs for steps idx, with openpi's augmentation when `augment` (augment_images). The world
+        objective's targets (world_targets) stay the un-augmented frames: the head decodes the world, not the
+        augmentation."""
         A = self.arrays
         steps = np.minimum(idx[:, None] + np.arange(self.chunk), self.last[idx][:, None])  # past the end: the
         rgb = torch.from_numpy(A["rgb"][idx]).permute(0, 1, 4, 2, 3).float() / 255  # resting frame's hold
-        K = torch.from_numpy(A["K"][idx]).clone()                        # (B, V, 3, 3)
-        if pad:
-            rgb[keep:], offset = random_shift(rgb[keep:], pad, rng)      # offset (B-keep, V, 2) pixels
-            K[keep:, :, :2, 2] -= offset
+        K, viewmat = torch.from_numpy(A["K"][idx]), torch.from_numpy(A["viewmat"][idx])  # (B, V, 3, 3), (B, V, 4, 4)
+        if augment:
+            rgb, K, viewmat = augment_images(rgb, K, viewmat, rng)
         return {"rgb": rgb, "state": torch.from_numpy(A["state"][idx]),
                 "instruction": [self.instructions[i] for i in idx],
-                "K": K, "viewmat": torch.from_numpy(A["viewmat"][idx]), "actions": torch.from_numpy(A["action"][steps]),
+                "K": K, "viewmat": viewmat, "actions": torch.from_numpy(A["action"][steps]),
                 "target": torch.from_numpy(A["target"][idx])}
 
     def images(self, idx, views, size):
@@ -197,18 +223,21 @@ class Demos:
         return targets
 
 
-def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_size=None):
+def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_size=None, world_rng=None):
     """One optimiser step on a random batch drawn from `shard` (demo step indices, default all); the head decodes
-    and renders only the first render_batch samples. `policy` may be wrapped in DistributedDataParallel."""
+    and renders only the first render_batch samples. rng draws the batch and its augmentation, world_rng (default
+    rng) the rendered views and horizons, so arms with and without a head can draw the same batches. `policy` may
+    be wrapped in DistributedDataParallel."""
     core = getattr(policy, "module", policy)                             # the Policy inside a DDP wrapper
     shard = np.arange(demos.n) if shard is None else shard
     idx = shard[rng.integers(0, len(shard), batch_size or cfg.batch_size)]
     keep = cfg.render_batch if core.cfg.has_head else 0
     with record_function("data"):
-        batch = to_device(demos.policy_batch(idx, rng, cfg.shift_pad, keep), device)
+        batch = to_device(demos.policy_batch(idx, rng, cfg.augment), device)
         targets, world_index = {}, None
         if core.cfg.has_head:
-            targets = to_device(demos.world_targets(idx[:keep], rng, cfg, core.cfg.has_future), device)
+            targets = to_device(demos.world_targets(idx[:keep], world_rng or rng, cfg, core.cfg.has_future),
+                                device)
             world_index = torch.arange(keep, device=device)
         targets["target"] = batch["target"]
     out = policy(batch, world_index=world_index)
@@ -288,7 +317,7 @@ def gradient_norms(ckpt_path, batches=20):
     keep = cfg.render_batch if policy.cfg.has_head else 0
     for _ in range(batches):
         idx = rng.integers(0, demos.n, cfg.batch_size)
-        batch = demos.policy_batch(idx, rng, cfg.shift_pad, keep)
+        batch = demos.policy_batch(idx, rng, cfg.augment)
         out = policy(batch, world_index=torch.arange(keep) if keep else None)
         terms = {"act": losses.action_loss(out)}
         if out["target"] is not None:
@@ -331,17 +360,38 @@ def profile_step(cfg, weights, model_fields, steps=5):
         print(f"| {k} | {ms.get(k, 0):.0f} | {ms.get(k, 0) / total:.0%} |")
 
 
-def random_shift(rgb, pad, rng):
-    """DrQ-style augmentation: replicate-pad each image by `pad` pixels and crop back at a random offset.
-    Returns the images and the offset (B,V,2) by which scene content moved in x and y (pixels)."""
-    B, V, C, H, W = rgb.shape
-    if B == 0:                                                           # every sample is rendered: none to shift
-        return rgb, torch.zeros(0, V, 2)
-    padded = F.pad(rgb.flatten(0, 1), (pad,) * 4, mode="replicate")     # (B*V, C, H+2p, W+2p)
-    dx, dy = rng.integers(0, 2 * pad + 1, (2, B * V))
-    crops = [padded[i, :, y:y + H, x:x + W] for i, (x, y) in enumerate(zip(dx, dy))]
-    offset = torch.from_numpy(np.stack([dx, dy], -1) - pad).float().reshape(B, V, 2)
-    return torch.stack(crops).reshape(B, V, C, H, W), offset
+def augment_images(rgb, K, viewmat, rng):
+    """openpi's preprocess_observation(train=True), drawn per image: the agentview (view 0) is cropped to 95% at
+    a random place, resized back and rotated by up to +-5 degrees about its centre; every view gets a colour
+    jitter (torchvision's brightness 0.3, contrast 0.4, saturation 0.5). rgb (B,V,3,H,W) in [0, 1], square.
+
+    The crop and rotation are a new pinhole camera, returned with the images so that the world tokens' rays and
+    the head's unprojection stay calibrated: the crop scales the focal length by 1/0.95 and moves the principal
+    point, the rotation turns the camera about its optical axis (exact for square pixels, fx = fy)."""
+    B, V, _, H, W = rgb.shape
+    s, c = AUGMENT["crop"], W / 2
+    corner = torch.from_numpy(rng.uniform(0, (1 - s) * W, (B, 2))).float()   # crop window's top-left, pixels
+    theta = torch.from_numpy(np.deg2rad(rng.uniform(-1, 1, B) * AUGMENT["rotate_deg"])).float()
+    cos, sin = theta.cos(), theta.sin()
+    R = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # (B, 2, 2) image rotation
+    # Output pixel p samples input pixel corner + s * (c + R^T (p - c)); affine_grid wants it in [-1, 1] units.
+    grid_theta = torch.cat([s * R.transpose(1, 2), (2 * corner / W + s - 1)[..., None]], -1)  # (B, 2, 3)
+    grid = F.affine_grid(grid_theta, (B, 3, H, W), align_corners=False)
+    rgb, K, viewmat = rgb.clone(), K.clone(), viewmat.clone()
+    rgb[:, 0] = F.grid_sample(rgb[:, 0], grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    pp = K[:, 0, :2, 2]                                                  # (B, 2) principal point
+    K[:, 0, :2, :2] /= s
+    K[:, 0, :2, 2] = c + (R @ ((pp - corner) / s - c)[..., None])[..., 0]
+    roll = torch.eye(4).repeat(B, 1, 1)
+    roll[:, :2, :2] = R                                                  # the camera frame turned about its z axis
+    viewmat[:, 0] = roll @ viewmat[:, 0]
+    u = lambda lo_hi: torch.from_numpy(rng.uniform(1 - lo_hi, 1 + lo_hi, (B, V, 1, 1, 1))).float()  # noqa: E731
+    gray = lambda x: (x * torch.tensor([0.299, 0.587, 0.114])[:, None, None]).sum(2, keepdim=True)  # noqa: E731
+    rgb = (rgb * u(AUGMENT["brightness"])).clamp(0, 1)
+    mean = gray(rgb).mean((-2, -1), keepdim=True)
+    rgb = ((rgb - mean) * u(AUGMENT["contrast"]) + mean).clamp(0, 1)
+    g = gray(rgb)
+    return ((rgb - g) * u(AUGMENT["saturation"]) + g).clamp(0, 1), K, viewmat
 
 
 def to_device(obj, device):
@@ -359,6 +409,69 @@ def save_checkpoint(path, **ckpt):
     tmp = path + ".tmp"
     torch.save({"format": model.CKPT_FORMAT, **ckpt}, tmp)
     os.replace(tmp, path)
+
+
+REMAKE_BASE = "python train.py --make-base"
+
+
+def load_base(path, sha256):
+    """The base file (write_base) as a dict, or a ValueError naming the problem. The file must hash to sha256,
+    the SHA-256 recorded for it, so a changed or truncated base is refused before it is read; it is opened with
+    weights_only=True and holds only tensors and plain data."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no base at {path}; re-make it with: {REMAKE_BASE} (or --from-scratch)")
+    with open(path, "rb") as f:
+        data = f.read()
+    got = hashlib.sha256(data).hexdigest()
+    if got != sha256:
+        raise ValueError(f"base {path} has SHA-256 {got[:16]}.., not the recorded {sha256[:16] or '(none)'}..: "
+                         f"changed or truncated; restore it from git or re-make it: {REMAKE_BASE}")
+    base = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    if not isinstance(base, dict) or base.get("format") != BASE_FORMAT \
+            or set(base["model_config"]) != {f.name for f in fields(model.ModelConfig)}:
+        raise ValueError(f"base {path} was made by other code (its format or model settings differ from this "
+                         f"code's); re-make it with: {REMAKE_BASE}")
+    return base
+
+
+def fine_tune_config(base, variant, model_fields):
+    """The ModelConfig of a policy fine-tuned from `base`: the base's architecture and vocabulary, with the
+    variant's world tokens and head configured by model_fields (which may not change what the base fixes)."""
+    own = {*HEAD_ONLY, *TOKENS_ONLY, "target_readout"}                  # settings of the parts the base lacks
+    fixed = {k: v for k, v in base["model_config"].items() if k not in {*own, "variant", "deployed"}}
+    for k, v in model_fields.items():
+        if k in fixed and (tuple(v) if isinstance(v, list) else v) != fixed[k]:
+            raise ValueError(f"{k} is the base's ({fixed[k]}): fine-tuning keeps its architecture; "
+                             f"--from-scratch trains another")
+    return model.ModelConfig(**{**model_fields, **fixed, "variant": variant})
+
+
+def load_base_weights(policy, base):
+    """Copy the base's EMA weights (and its state/action normalisation) into `policy`. Every tensor of the base
+    must fit, except the read-out when the policy has none; the policy's own new parts (world tokens, head) stay
+    freshly initialised. Returns the names of those fresh tensors."""
+    mine, theirs = policy.state_dict(), base["ema"]
+    unused = [k for k in theirs if k not in mine and not (k.startswith("target_head.") and policy.target_head is None)]
+    wrong = [k for k in theirs if k in mine and mine[k].shape != theirs[k].shape]
+    fresh = [k for k in mine if k not in theirs]
+    if unused or wrong or any(not k.startswith(("world.", "head.")) for k in fresh):
+        raise ValueError(f"the base does not fit this code's model (unused {unused[:2]}, other shapes {wrong[:2]}, "
+                         f"missing {[k for k in fresh if not k.startswith(('world.', 'head.'))][:2]}); "
+                         f"re-make it with: {REMAKE_BASE}")
+    policy.load_state_dict({k: v for k, v in theirs.items() if k in mine}, strict=False)
+    return fresh
+
+
+def write_base(ckpt_path, path, command):
+    """Stage 1's product: the EMA weights of ckpt_path with the configs and the command that made them, no
+    optimiser state, written atomically. Returns its SHA-256, to record as BASE_SHA256."""
+    ckpt = model.load_checkpoint(ckpt_path)
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    torch.save({"format": BASE_FORMAT, "command": command, "step": ckpt["step"], "ema": ckpt["ema"],
+                **{k: ckpt[k] for k in ("model_config", "train_config", "loss_weights")}}, path + ".tmp")
+    os.replace(path + ".tmp", path)
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
 
 
 def lr_at(step, cfg):
@@ -386,10 +499,12 @@ def distributed(device):
     return rank, world, device
 
 
-def train(cfg, weights, model_fields=None, resume=False):
+def train(cfg, weights, model_fields=None, resume=False, base=None):
     """Train one policy; returns (checkpoint path, trained policy). model_fields: ModelConfig fields to change.
-    resume: continue <out>/ckpt.pt as it was configured (only steps and device come from cfg). Under torchrun
-    every rank trains on its own shard with batch_size / world_size samples; only rank 0 logs and checkpoints."""
+    Stage 2 (cfg.from_scratch False) starts from the base (load_base(cfg.base, ...) unless given), stage 1 and
+    --from-scratch from random weights. resume: continue <out>/ckpt.pt as it was configured (only steps and device
+    come from cfg). Under torchrun every rank trains on its own shard with batch_size / world_size samples; only
+    rank 0 logs and checkpoints."""
     ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
     prior = model.load_checkpoint(ckpt_path) if resume else None
     if prior is not None:
@@ -404,6 +519,7 @@ def train(cfg, weights, model_fields=None, resume=False):
                          f"least render_batch {cfg.render_batch} samples")
     torch.manual_seed(cfg.seed + 100_003 * rank)                         # ranks draw different flow noise
     rng = np.random.default_rng(cfg.seed if world == 1 else [cfg.seed, rank])  # and different batches
+    world_rng = np.random.default_rng([cfg.seed, rank, 1])              # the head's draws: apart, see train_step
     collect = lambda: collect_demos(cfg, verbose=rank == 0)  # noqa: E731
     if rank == 0:                                                        # one writer for the demo cache
         files = collect()
@@ -413,29 +529,39 @@ def train(cfg, weights, model_fields=None, resume=False):
         files = collect()
     if prior is not None:
         mcfg = model.ModelConfig(**prior["model_config"])
-    else:
+    elif cfg.from_scratch:
         vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
         mcfg = model.ModelConfig(**{**(model_fields or {}), "variant": cfg.variant, "vocab": vocab})
+    else:
+        base = base or load_base(cfg.base, cfg.base_sha256)
+        mcfg = fine_tune_config(base, cfg.variant, model_fields or {})
     check_together(cfg, mcfg)
     demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
     shard = np.arange(rank, demos.n, world)                              # this rank's demo steps
     policy = model.Policy(mcfg)
-    policy.set_normalization(*demos.stats())
+    start = "random weights"
+    if prior is None and not cfg.from_scratch:                           # the base's normalisation too
+        start = f"the base {cfg.base} ({len(load_base_weights(policy, base))} fresh tensors)"
+    else:
+        policy.set_normalization(*demos.stats())
     policy.to(device).train()                                            # before the optimiser holds its state
     ema = model.Policy(mcfg)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = 0
-    if prior is not None:
+    torch.manual_seed(cfg.seed + 100_003 * rank + 1)  # flow noise and times: the same in every arm of a seed,
+    if prior is not None:                              # whatever its fresh parameters drew at initialisation
         policy.load_state_dict(prior["model"])
         opt.load_state_dict(prior["optimizer"])
         step = prior["step"]
         if world == 1:                                                   # the same batches as an unbroken run
             rng.bit_generator.state = prior["rng"]["numpy"]
+            world_rng.bit_generator.state = prior["rng"]["world"]
             torch.set_rng_state(prior["rng"]["torch"])
             if device.type == "cuda" and prior["rng"]["cuda"] is not None:
                 torch.cuda.set_rng_state_all(prior["rng"]["cuda"])
         else:  # only rank 0's streams were saved: each rank starts a fresh one, not a replay of step 0's batches
             rng = np.random.default_rng([cfg.seed, rank, step])
+            world_rng = np.random.default_rng([cfg.seed, rank, step, 1])
             torch.manual_seed(int(rng.integers(2 ** 62)))
         print(f"resumed {ckpt_path} at step {step}")
     net = policy                                                         # what train_step calls
@@ -454,19 +580,21 @@ def train(cfg, weights, model_fields=None, resume=False):
         save_checkpoint(ckpt_path, model_config=asdict(mcfg), train_config=asdict(cfg), loss_weights=asdict(weights),
                         run=run_label(cfg, mcfg, weights), model=policy.state_dict(), ema=ema.state_dict(),
                         optimizer=opt.state_dict(), step=step,
-                        rng={"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
+                        rng={"numpy": rng.bit_generator.state, "world": world_rng.bit_generator.state,
+                             "torch": torch.get_rng_state(),
                              "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None})
 
     log = print if rank == 0 else (lambda *a, **k: None)
-    log(f"training {run_label(cfg, mcfg, weights)} on {device} x {world}: {demos.n} samples from {len(files)} "
-        f"demos, {policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
+    log(f"training {run_label(cfg, mcfg, weights)} on {device} x {world} from {start}: {demos.n} samples from "
+        f"{len(files)} demos, {policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
     t_log, t_start, start_step = time.time(), time.time(), step
     while step < cfg.steps:
         t0 = time.time()
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
         try:
-            loss, terms = train_step(net, opt, demos, cfg, weights, rng, device, shard, cfg.batch_size // world)
+            loss, terms = train_step(net, opt, demos, cfg, weights, rng, device, shard, cfg.batch_size // world,
+                                     world_rng)
         except FloatingPointError as e:
             last = f"{ckpt_path} (step {saved['step']})" if saved["step"] is not None else "none yet"
             raise SystemExit(f"training stopped at step {step + 1}: {e}. Last good checkpoint: {last}") from e
@@ -504,7 +632,8 @@ CONFIGS = ((TrainConfig, "", ()), (model.ModelConfig, "", ("variant", "deployed"
 
 
 def parse_args(argv=None):
-    """(TrainConfig, ModelConfig fields to change, LossWeights, args): defaults, then --tiny, then the flags."""
+    """(TrainConfig, ModelConfig fields to change, LossWeights, args): defaults, then --make-base, then --tiny,
+    then the flags."""
     p = Parser(description="Train a GaussianDream++ (teaching scale) policy.",
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for cls, prefix, skip in CONFIGS:
@@ -518,6 +647,8 @@ def parse_args(argv=None):
                 kw = {"action": argparse.BooleanOptionalAction}
             group.add_argument("--" + (prefix + f.name).replace("_", "-"), dest=prefix + f.name,
                                default=argparse.SUPPRESS, help=helps.get(f.name, "").replace("%", "%%"), **kw)
+    p.add_argument("--make-base", action="store_true", help="stage 1: train the base with the preset " + ", ".join(
+        f"{k}={v}" for k, v in BASE.items()) + ", then write --base (flags given still win)")
     p.add_argument("--tiny", action="store_true", help="the smoke preset: " + ", ".join(
         f"{k}={v}" for k, v in TINY.items()) + " (flags given still win)")
     p.add_argument("--resume", action="store_true", help="continue <out>/ckpt.pt as it was configured")
@@ -526,7 +657,7 @@ def parse_args(argv=None):
     p.add_argument("--grad-norms", action="store_true", help="per-term gradient norms of <out>/ckpt.pt, by group")
     args = vars(p.parse_args(argv))
     args = {k: tuple(v) if isinstance(v, list) else v for k, v in args.items()}  # tuple fields (nargs="+")
-    given = {**(TINY if args["tiny"] else {}), **args}
+    given = {**(BASE if args["make_base"] else {}), **(TINY if args["tiny"] else {}), **args}
     try:
         cfg = TrainConfig(**{f.name: given[f.name] for f in fields(TrainConfig) if f.name in given})
         model_fields = {f.name: given[f.name] for f in fields(model.ModelConfig) if f.name in given}
@@ -550,9 +681,23 @@ def main(argv=None):
     if args["grad_norms"]:
         print(gradient_norms(os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")))
         return
-    ckpt_path, _ = train(cfg, weights, model_fields, resume=args["resume"])
-    if int(os.environ.get("RANK", "0")) == 0:
-        evaluate.after_training(ckpt_path, cfg.eval_episodes)
+    base = None
+    if not (cfg.from_scratch or args["resume"]):                         # refused before any demo is collected
+        try:
+            base = load_base(cfg.base, cfg.base_sha256)
+            fine_tune_config(base, cfg.variant, model_fields)
+        except (FileNotFoundError, ValueError) as e:
+            print(f"train.py: error: {e}", file=sys.stderr)             # one line, exit 2 like a bad flag
+            raise SystemExit(2) from e
+    ckpt_path, _ = train(cfg, weights, model_fields, resume=args["resume"], base=base)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
+    if args["make_base"]:
+        command = "python train.py " + " ".join(sys.argv[1:] if argv is None else argv)
+        sha = write_base(ckpt_path, cfg.base, command)
+        print(f"base: {cfg.base} ({os.path.getsize(cfg.base) / 2**20:.1f} MB), SHA-256 {sha}; fine-tune from it with "
+              f"--base {cfg.base} --base-sha256 {sha}, or record it as train.BASE_SHA256 to ship it")
+    evaluate.after_training(ckpt_path, cfg.eval_episodes)
 
 
 if __name__ == "__main__":
