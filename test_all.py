@@ -1599,6 +1599,20 @@ def test_a_changed_truncated_or_misfit_base_is_refused_in_one_line(tiny_base, tm
         train.load_base_weights(model.Policy(train.fine_tune_config(other, "full", {})), other)
 
 
+@pytest.mark.parametrize("variant", ["pi05", "full"])
+def test_the_shipped_seed_0_policies_evaluate_right_after_cloning(variant):
+    """results/main/<variant>_s0/policy.pt: EMA weights fine-tuned from the shipped base, at most 8 MB; `full`
+    keeps its head so that --visualize works."""
+    path = f"results/main/{variant}_s0/policy.pt"
+    assert os.path.getsize(path) <= 8 * 2 ** 20
+    ckpt = model.load_checkpoint(path)
+    policy = model.Policy.from_checkpoint(ckpt)
+    assert ckpt["train_config"]["base_sha256"] == train.BASE_SHA256 and ckpt["train_config"]["seed"] == 0
+    assert policy.cfg.variant == variant and (policy.head is not None) == (variant == "full")
+    obs = evaluate.obs_to_batch([sim.PickPlaceEnv(tasks=ckpt["train_config"]["tasks"]).reset(seed=0)[0]], "cpu")
+    assert torch.isfinite(policy.deploy().sample_actions(obs)).all()
+
+
 def test_the_shipped_base_loads_into_this_code():
     """The base in the repository fits today's ModelConfig and every variant; if the architecture changed, this
     fails naming the command that re-makes it."""
@@ -1662,6 +1676,10 @@ def test_train_smoke_writes_checkpoint_and_figure(tiny_run):
     assert os.path.getsize(os.path.join(out, "world.png")) > 1000
     policy = model.Policy.from_checkpoint(ckpt)
     assert torch.equal(policy.state_dict()["action_std"], ckpt["ema"]["action_std"])
+    shipped = model.load_checkpoint(os.path.join(out, "policy.pt"))           # the file to ship: EMA weights only
+    assert not {"model", "optimizer", "rng"} & set(shipped) and shipped["run"] == ckpt["run"]
+    assert all(torch.equal(shipped["ema"][k], v) for k, v in ckpt["ema"].items())
+    assert os.path.getsize(os.path.join(out, "policy.pt")) < os.path.getsize(os.path.join(out, "ckpt.pt")) / 2
 
 
 def test_run_label_names_what_a_run_changed_of_the_recipe():

@@ -46,7 +46,6 @@ import sim
 
 BASE_PATH = "results/base/base.pt"
 BASE_SHA256 = ""  # of the shipped base: python train.py --make-base prints it
-BASE_FORMAT = "gaussiandream-pp-teaching-base/1"
 AUGMENT = {"crop": 0.95, "rotate_deg": 5.0,                     # agentview only, openpi's crop-resize-rotate
            "brightness": 0.3, "contrast": 0.4, "saturation": 0.5}  # every view
 
@@ -415,9 +414,9 @@ REMAKE_BASE = "python train.py --make-base"
 
 
 def load_base(path, sha256):
-    """The base file (write_base) as a dict, or a ValueError naming the problem. The file must hash to sha256,
-    the SHA-256 recorded for it, so a changed or truncated base is refused before it is read; it is opened with
-    weights_only=True and holds only tensors and plain data."""
+    """The base (a policy file of the --make-base run, write_policy) as a dict, or a ValueError naming the
+    problem. The file must hash to sha256, the SHA-256 recorded for it, so a changed or truncated base is refused
+    before it is read; it is opened with weights_only=True and holds only tensors and plain data."""
     if not os.path.exists(path):
         raise FileNotFoundError(f"no base at {path}; re-make it with: {REMAKE_BASE} (or --from-scratch)")
     with open(path, "rb") as f:
@@ -427,7 +426,7 @@ def load_base(path, sha256):
         raise ValueError(f"base {path} has SHA-256 {got[:16]}.., not the recorded {sha256[:16] or '(none)'}..: "
                          f"changed or truncated; restore it from git or re-make it: {REMAKE_BASE}")
     base = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    if not isinstance(base, dict) or base.get("format") != BASE_FORMAT \
+    if not isinstance(base, dict) or base.get("format") != model.CKPT_FORMAT or "command" not in base \
             or set(base["model_config"]) != {f.name for f in fields(model.ModelConfig)}:
         raise ValueError(f"base {path} was made by other code (its format or model settings differ from this "
                          f"code's); re-make it with: {REMAKE_BASE}")
@@ -462,14 +461,13 @@ def load_base_weights(policy, base):
     return fresh
 
 
-def write_base(ckpt_path, path, command):
-    """Stage 1's product: the EMA weights of ckpt_path with the configs and the command that made them, no
-    optimiser state, written atomically. Returns its SHA-256, to record as BASE_SHA256."""
+def write_policy(ckpt_path, path, **more):
+    """The trained policy of ckpt_path as a file to ship: its EMA weights (the head included, for --visualize)
+    and configs, no optimiser state or raw weights, so a third of the size. evaluate.py reads it like a
+    checkpoint. more: entries to add (the base's command). Written atomically; returns its SHA-256."""
     ckpt = model.load_checkpoint(ckpt_path)
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    torch.save({"format": BASE_FORMAT, "command": command, "step": ckpt["step"], "ema": ckpt["ema"],
-                **{k: ckpt[k] for k in ("model_config", "train_config", "loss_weights")}}, path + ".tmp")
-    os.replace(path + ".tmp", path)
+    save_checkpoint(path, **{k: ckpt[k] for k in ("model_config", "train_config", "loss_weights", "run", "step",
+                                                  "ema")}, **more)
     with open(path, "rb") as f:
         return hashlib.sha256(f.read()).hexdigest()
 
@@ -692,9 +690,10 @@ def main(argv=None):
     ckpt_path, _ = train(cfg, weights, model_fields, resume=args["resume"], base=base)
     if int(os.environ.get("RANK", "0")) != 0:
         return
+    write_policy(ckpt_path, os.path.join(os.path.dirname(ckpt_path), "policy.pt"))  # EMA weights, to ship
     if args["make_base"]:
         command = "python train.py " + " ".join(sys.argv[1:] if argv is None else argv)
-        sha = write_base(ckpt_path, cfg.base, command)
+        sha = write_policy(ckpt_path, cfg.base, command=command)
         print(f"base: {cfg.base} ({os.path.getsize(cfg.base) / 2**20:.1f} MB), SHA-256 {sha}; fine-tune from it with "
               f"--base {cfg.base} --base-sha256 {sha}, or record it as train.BASE_SHA256 to ship it")
     evaluate.after_training(ckpt_path, cfg.eval_episodes)
