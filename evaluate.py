@@ -191,8 +191,8 @@ def print_table(report):
 def compare(paths, chart=None):
     """The main table from evaluation reports (JSON): success per condition for each run label (the variant and
     its recipe changes, see run_label), mean over its seeds (reports), with a 95% Wilson interval over all pooled
-    episodes, and the difference last minus first label. Writes a bar chart PNG (OpenCV) when `chart` is given.
-    Returns the table as markdown."""
+    episodes, and the last label minus the first paired by training seed (the seeds both have): mean +- standard
+    error over the pairs. Writes a bar chart PNG (OpenCV) when `chart` is given. Returns the table as markdown."""
     reports = [json.load(open(p)) for p in paths]
     old = [p for p, r in zip(paths, reports) if "levels" not in r]
     if old:
@@ -212,13 +212,24 @@ def compare(paths, chart=None):
             cell[v, s] = (np.mean([r["rates"][s]["success"] for r in mine]), *wilson(sum(eps), len(eps)),
                           len(eps), len(mine))
     seeds = {v: cell[v, shifts[0]][4] for v in variants}
+    by_seed = {v: {r["train_seed"]: r for r in reports if r["run"] == v} for v in variants}
+    twice = [v for v in variants if len(by_seed[v]) < seeds[v]]
+    if twice:
+        raise ValueError(f"{twice[0]!r} has two reports of one training seed: pass each run once")
+    pairs = sorted(set(by_seed[variants[0]]) & set(by_seed[variants[-1]]))
+    if len(variants) > 1 and not pairs:
+        raise ValueError(f"{variants[-1]!r} and {variants[0]!r} share no training seed: nothing to pair")
     head = "| condition | " + " | ".join(f"{v} ({seeds[v]} seed{'s' * (seeds[v] > 1)})" for v in variants)
-    lines = [head + (f" | {variants[-1]} - {variants[0]} |" if len(variants) > 1 else " |"),
-             "|---" * (len(variants) + 1 + (len(variants) > 1)) + "|"]
+    lines = [head + (f" | {variants[-1]} - {variants[0]} (paired, {len(pairs)} seeds) |" if len(variants) > 1
+                     else " |"), "|---" * (len(variants) + 1 + (len(variants) > 1)) + "|"]
     for s in shifts:
         row = [f"{100 * cell[v, s][0]:.1f} ({100 * cell[v, s][1]:.0f}-{100 * cell[v, s][2]:.0f}, n={cell[v, s][3]})"
                for v in variants]
-        diff = [f"{100 * (cell[variants[-1], s][0] - cell[variants[0], s][0]):+.1f}"] if len(variants) > 1 else []
+        diff = []
+        if len(variants) > 1:
+            d = 100 * np.array([by_seed[variants[-1]][k]["rates"][s]["success"]
+                                - by_seed[variants[0]][k]["rates"][s]["success"] for k in pairs])
+            diff = [f"{d.mean():+.1f}" + (f" +- {d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else "")]
         lines.append(f"| {'**Overall**' if s == 'overall' else s} | " + " | ".join(row + diff) + " |")
     if chart:
         import cv2
@@ -543,7 +554,7 @@ def main(argv=None):
     p.add_argument("--nominal-camera", action="store_true", help="tell the policy the unshifted agentview "
                    "calibration (a probe of the world tokens' input)")
     p.add_argument("--latency", action="store_true", help="time one action chunk against pi05 and stop")
-    p.add_argument("--pi05-ckpt", default="runs/pi05/ckpt.pt", help="baseline checkpoint for --latency")
+    p.add_argument("--pi05-ckpt", default="results/main/pi05_s0/policy.pt", help="baseline policy for --latency")
     p.add_argument("--compare", nargs="+", metavar="REPORT", help="print the main table from report.json files "
                    "(baseline variant first), write --chart if given, then stop")
     p.add_argument("--chart", default="", help="bar chart PNG written by --compare")

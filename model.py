@@ -571,7 +571,7 @@ class Policy(nn.Module):
         return policy
 
 
-CKPT_FORMAT = "gaussiandream-pp-teaching/5"
+CKPT_FORMAT = "gaussiandream-pp-teaching/6"
 
 
 def load_checkpoint(path, map_location="cpu"):

@@ -310,7 +310,7 @@ class PickPlaceEnv:
         # shift and the conditions compare episode by episode.
         self.shift_rng, jitter_rng = np.random.default_rng([seed, 1]), np.random.default_rng([seed, 3])
         task = options.get("task", np.random.default_rng([seed, 4]).integers(len(self.tasks)))
-        if not (isinstance(task, (int, np.integer)) and 0 <= task < len(self.tasks)):
+        if isinstance(task, bool) or not (isinstance(task, (int, np.integer)) and 0 <= task < len(self.tasks)):
             raise ValueError(f"task must be an integer in 0..{len(self.tasks) - 1} (this scene's tasks), got {task!r}")
         self.task = self.tasks[task]
         for _ in range(100):                                             # until the task is in view: the same
@@ -623,7 +623,8 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
     """Run the expert (executing its action plus Gaussian noise, storing the clean action, DART style) and cache
     one npz per successful episode under out_dir. Returns the list of episode files. Seeds seed, seed+1, ...
     camera_jitter: the agentview jitters by CAMERA_JITTER between episodes (False: LIBERO's fixed camera).
-    tasks: the episode of seed s does TASKS[s % tasks], so 50 * tasks episodes give 50 demos a task, as in LIBERO.
+    tasks: the episode of seed s does TASKS[s % tasks], so 50 * tasks episodes give 50 demos a task, as in LIBERO
+    (the expert solves every training episode; a failed one would be skipped and counted).
 
     Per step t (T steps): rgb (T,V,H,W,3) uint8, depth (T,V,H,W) float32 m, valid (T,V,H,W) bool, seg (T,V,H,W)
     int16 body id (-1 none), K (T,V,3,3), viewmat (T,V,4,4), state (T,4), action (T,4), poses (T,nbody,7)

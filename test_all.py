@@ -1555,20 +1555,23 @@ def test_fine_tuning_starts_from_the_base_and_paired_arms_draw_the_same_batches(
     seen = {}
     real = train.Demos.policy_batch
 
-    def spy(self, idx, rng, augment):
-        batch = real(self, idx, rng, augment)
+    def spy(self, idx, rng, augment, plain=0):
+        batch = real(self, idx, rng, augment, plain)
         seen.setdefault(run, []).append((idx.copy(), batch["rgb"].clone()))
         return batch
 
     monkeypatch.setattr(train.Demos, "policy_batch", spy)
+    loaded, load = [], train.load_base_weights
+    monkeypatch.setattr(train, "load_base_weights", lambda p, b: loaded.append(p.cfg.variant) or load(p, b))
     noise, torch_randn = {}, torch.randn_like
     for run in ("pi05", "full"):
         monkeypatch.setattr(torch, "randn_like", lambda x, _r=run: noise.setdefault(_r, []).append(torch_randn(x))
                             or noise[_r][-1])
         train.main(tiny_args(data, str(tmp_path / run), "--variant", run, "--eval-episodes", "0", *flags))
-    assert len(seen["pi05"]) == len(seen["full"]) == train.TINY["steps"]
+    assert loaded == ["pi05", "full"] and len(seen["pi05"]) == len(seen["full"]) == train.TINY["steps"]
     for (i0, r0), (i1, r1) in zip(seen["pi05"], seen["full"]):         # same samples, same augmentation
         assert np.array_equal(i0, i1) and torch.equal(r0, r1)
+    assert len(noise["pi05"]) == len(noise["full"]) == train.TINY["steps"]
     assert all(torch.equal(a, b) for a, b in zip(noise["pi05"], noise["full"]))  # and the same flow noise
     ckpt = model.load_checkpoint(str(tmp_path / "full" / "ckpt.pt"))
     assert ckpt["train_config"]["base_sha256"] == sha and not ckpt["train_config"]["from_scratch"]
@@ -1577,7 +1580,7 @@ def test_fine_tuning_starts_from_the_base_and_paired_arms_draw_the_same_batches(
 
 def test_a_changed_truncated_or_misfit_base_is_refused_in_one_line(tiny_base, tmp_path, capsys):
     data, path, sha, flags = tiny_base
-    blob = open(path, "rb").read()
+    blob, policy = open(path, "rb").read(), os.path.join(os.path.dirname(path), "run", "policy.pt")
     changed = bytearray(blob)
     changed[len(blob) // 2] ^= 1
     for name, content in (("truncated.pt", blob[:len(blob) // 2]), ("changed.pt", bytes(changed))):
@@ -1587,7 +1590,9 @@ def test_a_changed_truncated_or_misfit_base_is_refused_in_one_line(tiny_base, tm
         err = capsys.readouterr().err
         assert e.value.code == 2 and "changed or truncated" in err and len(err.strip().splitlines()) == 1, err
     for more, message in ((["--base", str(tmp_path / "none.pt")], "no base at"),
-                          (["--d-model", "48"], "d_model is the base's (32)")):
+                          (["--d-model", "48"], "--d-model is fixed by the base (32)"),
+                          (["--base", policy, "--base-sha256", hashlib.sha256(open(policy, "rb").read()).hexdigest()],
+                           "a policy, not a base")):
         with pytest.raises(SystemExit) as e:
             train.main(tiny_args(data, str(tmp_path / "run"), *flags, *more))
         err = capsys.readouterr().err
@@ -1879,8 +1884,8 @@ def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypat
     cfg, fields_, w, _ = train.parse_args(tiny_args(data, str(tmp_path)))
     real, calls = train.Demos.policy_batch, []
 
-    def poisoned(self, idx, rng, augment):
-        batch = real(self, idx, rng, augment)
+    def poisoned(self, idx, rng, augment, plain=0):
+        batch = real(self, idx, rng, augment, plain)
         calls.append(1)
         if len(calls) == 3:
             batch["actions"] = batch["actions"] * float("nan")
@@ -1990,6 +1995,10 @@ def test_augmentation_crop_and_rotation_are_the_camera_it_returns(demo, monkeypa
     blob = torch.exp(-((jj - p[:, 0, None, None]) ** 2 + (ii - p[:, 1, None, None]) ** 2) / (2 * 2.0 ** 2))
     rgb = blob[:, None, None].expand(B, 2, 3, H, H).float()              # (B, V, 3, H, W)
     out, K2, view2 = train.augment_images(rgb, K.float(), viewmat.float(), np.random.default_rng(0))
+    plain = train.augment_images(rgb, K.float(), viewmat.float(), np.random.default_rng(0), plain=3)
+    assert torch.allclose(plain[0][:3], rgb[:3], atol=1e-6) and torch.equal(plain[1][:3], K[:3].float())
+    assert torch.equal(plain[2][:3], viewmat[:3].float())                 # rendered rows: geometry kept
+    assert all(torch.equal(a[3:], b[3:]) for a, b in zip(plain, (out, K2, view2)))  # the others: the same draws
     w = out[:, 0, 0].double()                                            # (B, H, W)
     centroid = torch.stack([(w * jj).sum((1, 2)), (w * ii).sum((1, 2))], -1) / w.sum((1, 2))[:, None]
     expect = _project(K2[:, 0].double(), view2[:, 0].double(), X)
@@ -2029,24 +2038,30 @@ def test_wilson_interval():
     assert evaluate.wilson(0, 10)[0] == 0.0 and evaluate.wilson(10, 10)[1] == 1.0
 
 
-def test_compare_pools_seeds_and_differences(tmp_path):
-    def report(run, wins):  # wins: successes out of 10 per condition
+def test_compare_pools_seeds_and_pairs_the_difference_by_seed(tmp_path):
+    def report(run, seed, wins):  # wins: successes out of 10 per condition
         eps = [{"shift": sh, "success": i < wins[sh]} for sh in ("standard", "camera") for i in range(10)]
         rates = {sh: {"success": wins[sh] / 10} for sh in ("standard", "camera")}
         rates["overall"] = {"success": wins["camera"] / 10}
-        path = tmp_path / f"{run}_{wins['standard']}.json"
-        path.write_text(json.dumps({"run": run, "episodes": eps, "rates": rates, "levels": [1, 2, 3, 4, 5],
-                                    "exec_steps": 2}))
+        path = tmp_path / f"{run}_{seed}.json"
+        path.write_text(json.dumps({"run": run, "train_seed": seed, "episodes": eps, "rates": rates,
+                                    "levels": [1, 2, 3, 4, 5], "exec_steps": 2}))
         return str(path)
-    paths = [report("pi05", {"standard": 8, "camera": 2}), report("pi05", {"standard": 6, "camera": 4}),
-             report("full", {"standard": 9, "camera": 7})]
+    paths = [report("pi05", 0, {"standard": 8, "camera": 2}), report("pi05", 1, {"standard": 6, "camera": 4}),
+             report("full", 0, {"standard": 9, "camera": 7}), report("full", 1, {"standard": 6, "camera": 6}),
+             report("full", 2, {"standard": 10, "camera": 10})]              # seed 2 has no pi05 to pair with
     table = evaluate.compare(paths, str(tmp_path / "chart.png")).splitlines()
-    assert table[0] == "| condition | pi05 (2 seeds) | full (1 seed) | full - pi05 |"
+    assert table[0] == "| condition | pi05 (2 seeds) | full (3 seeds) | full - pi05 (paired, 2 seeds) |"
     lo, hi = evaluate.wilson(6, 20)                                       # camera, pi05: 2 + 4 of 20 pooled
-    assert table[3] == f"| camera | 30.0 ({100 * lo:.0f}-{100 * hi:.0f}, n=20) | 70.0 (40-89, n=10) | +40.0 |"
-    assert table[4].startswith("| **Overall** | 30.0") and table[2].endswith("| +20.0 |")
+    flo, fhi = evaluate.wilson(23, 30)
+    # camera pairs: 70 - 20 = 50 and 60 - 40 = 20 -> 35 +- 15 (standard error of 2 pairs)
+    assert table[3] == f"| camera | 30.0 ({100 * lo:.0f}-{100 * hi:.0f}, n=20) | 76.7 ({100 * flo:.0f}-" \
+                       f"{100 * fhi:.0f}, n=30) | +35.0 +- 15.0 |"
+    assert table[4].startswith("| **Overall** | 30.0") and table[2].endswith("| +5.0 +- 5.0 |")
     assert os.path.getsize(tmp_path / "chart.png") > 500
     assert evaluate.main(["--compare", str(tmp_path / "missing.json")]) == 2
+    with pytest.raises(ValueError, match="share no training seed"):
+        evaluate.compare([paths[0], paths[4]])
 
 
 def test_gaussian_source_pixels_agree_between_model_and_sim(demo):

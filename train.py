@@ -28,6 +28,7 @@ import io
 import math
 import os
 import re
+import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass, fields, replace
@@ -56,7 +57,7 @@ class TrainConfig:
     base: str = BASE_PATH        # the pretrained base that stage 2 fine-tunes (load_base)
     base_sha256: str = BASE_SHA256  # the base's recorded SHA-256: any other file is refused
     from_scratch: bool = False   # random weights instead of the base (stage 1, and the one-stage findings)
-    episodes: int = 200          # expert demos (seeds data_seed ..), episode i doing task i % tasks: 50 a task
+    episodes: int = 200          # expert demos, seeds data_seed.., the seed s doing task s % tasks: 50 a task
     data_seed: int = 0           # first demo seed; evaluation uses 1,000,000+ (test) and 2,000,000+ (validation)
     data_dir: str = ""           # demo cache (git-ignored); default data/demos[_fixed][_<n>tasks], see collect_demos
     camera_jitter: bool = True   # agentview jittered in the demos (sim.CAMERA_JITTER); off: LIBERO's fixed camera
@@ -170,16 +171,16 @@ class Demos:
         std = lambda x: np.maximum(x.std(0), 1e-3)                       # noqa: E731
         return [torch.tensor(v, dtype=torch.float32) for v in (s.mean(0), std(s), a.mean(0), std(a))]
 
-    def policy_batch(self, idx, rng, augment):
-        """Policy inputs for steps idx, with openpi's augmentation when `augment` (augment_images). The world
-        objective's targets (world_targets) stay the un-augmented frames: the head decodes the world, not the
-        augmentation."""
+    def policy_batch(self, idx, rng, augment, plain=0):
+        """Policy inputs for steps idx, with openpi's augmentation when `augment` (augment_images; the first
+        `plain` samples keep their geometry). The world objective's targets (world_targets) stay the
+        un-augmented frames: the head decodes the world, not the augmentation."""
         A = self.arrays
         steps = np.minimum(idx[:, None] + np.arange(self.chunk), self.last[idx][:, None])  # past the end: the
         rgb = torch.from_numpy(A["rgb"][idx]).permute(0, 1, 4, 2, 3).float() / 255  # resting frame's hold
         K, viewmat = torch.from_numpy(A["K"][idx]), torch.from_numpy(A["viewmat"][idx])  # (B, V, 3, 3), (B, V, 4, 4)
         if augment:
-            rgb, K, viewmat = augment_images(rgb, K, viewmat, rng)
+            rgb, K, viewmat = augment_images(rgb, K, viewmat, rng, plain)
         return {"rgb": rgb, "state": torch.from_numpy(A["state"][idx]),
                 "instruction": [self.instructions[i] for i in idx],
                 "K": K, "viewmat": viewmat, "actions": torch.from_numpy(A["action"][steps]),
@@ -231,8 +232,8 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
     shard = np.arange(demos.n) if shard is None else shard
     idx = shard[rng.integers(0, len(shard), batch_size or cfg.batch_size)]
     keep = cfg.render_batch if core.cfg.has_head else 0
-    with record_function("data"):
-        batch = to_device(demos.policy_batch(idx, rng, cfg.augment), device)
+    with record_function("data"):  # the first render_batch samples keep their geometry in every arm (pairing)
+        batch = to_device(demos.policy_batch(idx, rng, cfg.augment, cfg.render_batch), device)
         targets, world_index = {}, None
         if core.cfg.has_head:
             targets = to_device(demos.world_targets(idx[:keep], world_rng or rng, cfg, core.cfg.has_future),
@@ -316,7 +317,7 @@ def gradient_norms(ckpt_path, batches=20):
     keep = cfg.render_batch if policy.cfg.has_head else 0
     for _ in range(batches):
         idx = rng.integers(0, demos.n, cfg.batch_size)
-        batch = demos.policy_batch(idx, rng, cfg.augment)
+        batch = demos.policy_batch(idx, rng, cfg.augment, cfg.render_batch)
         out = policy(batch, world_index=torch.arange(keep) if keep else None)
         terms = {"act": losses.action_loss(out)}
         if out["target"] is not None:
@@ -359,31 +360,33 @@ def profile_step(cfg, weights, model_fields, steps=5):
         print(f"| {k} | {ms.get(k, 0):.0f} | {ms.get(k, 0) / total:.0%} |")
 
 
-def augment_images(rgb, K, viewmat, rng):
+def augment_images(rgb, K, viewmat, rng, plain=0):
     """openpi's preprocess_observation(train=True), drawn per image: the agentview (view 0) is cropped to 95% at
     a random place, resized back and rotated by up to +-5 degrees about its centre; every view gets a colour
     jitter (torchvision's brightness 0.3, contrast 0.4, saturation 0.5). rgb (B,V,3,H,W) in [0, 1], square.
 
     The crop and rotation are a new pinhole camera, returned with the images so that the world tokens' rays and
     the head's unprojection stay calibrated: the crop scales the focal length by 1/0.95 and moves the principal
-    point, the rotation turns the camera about its optical axis (exact for square pixels, fx = fy)."""
+    point, the rotation turns the camera about its optical axis (exact for square pixels, fx = fy). The first
+    `plain` samples keep their geometry (colour jitter only): each Gaussian of a rendered sample must sit on the
+    pixel whose exact flow supervises it. Every sample's draws are made, so the batches of two arms stay equal."""
     B, V, _, H, W = rgb.shape
     s, c = AUGMENT["crop"], W / 2
-    corner = torch.from_numpy(rng.uniform(0, (1 - s) * W, (B, 2))).float()   # crop window's top-left, pixels
-    theta = torch.from_numpy(np.deg2rad(rng.uniform(-1, 1, B) * AUGMENT["rotate_deg"])).float()
+    corner = torch.from_numpy(rng.uniform(0, (1 - s) * W, (B, 2))).float()[plain:]  # crop's top-left, pixels
+    theta = torch.from_numpy(np.deg2rad(rng.uniform(-1, 1, B) * AUGMENT["rotate_deg"])).float()[plain:]
     cos, sin = theta.cos(), theta.sin()
-    R = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # (B, 2, 2) image rotation
+    R = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # (B', 2, 2) image rotation
     # Output pixel p samples input pixel corner + s * (c + R^T (p - c)); affine_grid wants it in [-1, 1] units.
-    grid_theta = torch.cat([s * R.transpose(1, 2), (2 * corner / W + s - 1)[..., None]], -1)  # (B, 2, 3)
-    grid = F.affine_grid(grid_theta, (B, 3, H, W), align_corners=False)
+    grid_theta = torch.cat([s * R.transpose(1, 2), (2 * corner / W + s - 1)[..., None]], -1)  # (B', 2, 3)
+    grid = F.affine_grid(grid_theta, (len(R), 3, H, W), align_corners=False)
     rgb, K, viewmat = rgb.clone(), K.clone(), viewmat.clone()
-    rgb[:, 0] = F.grid_sample(rgb[:, 0], grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    pp = K[:, 0, :2, 2]                                                  # (B, 2) principal point
-    K[:, 0, :2, :2] /= s
-    K[:, 0, :2, 2] = c + (R @ ((pp - corner) / s - c)[..., None])[..., 0]
-    roll = torch.eye(4).repeat(B, 1, 1)
+    rgb[plain:, 0] = F.grid_sample(rgb[plain:, 0], grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    pp = K[plain:, 0, :2, 2]                                             # (B', 2) principal point
+    K[plain:, 0, :2, :2] /= s
+    K[plain:, 0, :2, 2] = c + (R @ ((pp - corner) / s - c)[..., None])[..., 0]
+    roll = torch.eye(4).repeat(len(R), 1, 1)
     roll[:, :2, :2] = R                                                  # the camera frame turned about its z axis
-    viewmat[:, 0] = roll @ viewmat[:, 0]
+    viewmat[plain:, 0] = roll @ viewmat[plain:, 0]
     u = lambda lo_hi: torch.from_numpy(rng.uniform(1 - lo_hi, 1 + lo_hi, (B, V, 1, 1, 1))).float()  # noqa: E731
     gray = lambda x: (x * torch.tensor([0.299, 0.587, 0.114])[:, None, None]).sum(2, keepdim=True)  # noqa: E731
     rgb = (rgb * u(AUGMENT["brightness"])).clamp(0, 1)
@@ -426,22 +429,26 @@ def load_base(path, sha256):
         raise ValueError(f"base {path} has SHA-256 {got[:16]}.., not the recorded {sha256[:16] or '(none)'}..: "
                          f"changed or truncated; restore it from git or re-make it: {REMAKE_BASE}")
     base = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    if not isinstance(base, dict) or base.get("format") != model.CKPT_FORMAT or "command" not in base \
+    if not isinstance(base, dict) or base.get("format") != model.CKPT_FORMAT \
             or set(base["model_config"]) != {f.name for f in fields(model.ModelConfig)}:
         raise ValueError(f"base {path} was made by other code (its format or model settings differ from this "
                          f"code's); re-make it with: {REMAKE_BASE}")
+    if "command" not in base:
+        raise ValueError(f"{path} is a policy, not a base (no --make-base command in it); make one with: "
+                         f"{REMAKE_BASE}")
     return base
 
 
 def fine_tune_config(base, variant, model_fields):
     """The ModelConfig of a policy fine-tuned from `base`: the base's architecture and vocabulary, with the
     variant's world tokens and head configured by model_fields (which may not change what the base fixes)."""
-    own = {*HEAD_ONLY, *TOKENS_ONLY, "target_readout"}                  # settings of the parts the base lacks
+    own = {*HEAD_ONLY, *TOKENS_ONLY, "target_readout",                # the parts the base lacks, and how the
+           "init_std", "flow_steps", "time_beta", "time_eps"}           # fresh ones start, train and sample
     fixed = {k: v for k, v in base["model_config"].items() if k not in {*own, "variant", "deployed"}}
     for k, v in model_fields.items():
         if k in fixed and (tuple(v) if isinstance(v, list) else v) != fixed[k]:
-            raise ValueError(f"{k} is the base's ({fixed[k]}): fine-tuning keeps its architecture; "
-                             f"--from-scratch trains another")
+            raise ValueError(f"--{k.replace('_', '-')} is fixed by the base ({fixed[k]}): fine-tuning keeps its "
+                             f"architecture; --from-scratch trains another")
     return model.ModelConfig(**{**model_fields, **fixed, "variant": variant})
 
 
@@ -453,10 +460,10 @@ def load_base_weights(policy, base):
     unused = [k for k in theirs if k not in mine and not (k.startswith("target_head.") and policy.target_head is None)]
     wrong = [k for k in theirs if k in mine and mine[k].shape != theirs[k].shape]
     fresh = [k for k in mine if k not in theirs]
-    if unused or wrong or any(not k.startswith(("world.", "head.")) for k in fresh):
+    missing = [k for k in fresh if not k.startswith(("world.", "head."))]
+    if unused or wrong or missing:
         raise ValueError(f"the base does not fit this code's model (unused {unused[:2]}, other shapes {wrong[:2]}, "
-                         f"missing {[k for k in fresh if not k.startswith(('world.', 'head.'))][:2]}); "
-                         f"re-make it with: {REMAKE_BASE}")
+                         f"missing {missing[:2]}); re-make it with: {REMAKE_BASE}")
     policy.load_state_dict({k: v for k, v in theirs.items() if k in mine}, strict=False)
     return fresh
 
@@ -516,7 +523,7 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
         raise ValueError(f"batch_size {cfg.batch_size} must split evenly over the {world} processes, each with at "
                          f"least render_batch {cfg.render_batch} samples")
     torch.manual_seed(cfg.seed + 100_003 * rank)                         # ranks draw different flow noise
-    rng = np.random.default_rng(cfg.seed if world == 1 else [cfg.seed, rank])  # and different batches
+    rng = np.random.default_rng([cfg.seed, rank, 0])                    # and different batches
     world_rng = np.random.default_rng([cfg.seed, rank, 1])              # the head's draws: apart, see train_step
     collect = lambda: collect_demos(cfg, verbose=rank == 0)  # noqa: E731
     if rank == 0:                                                        # one writer for the demo cache
@@ -537,17 +544,20 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
     demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
     shard = np.arange(rank, demos.n, world)                              # this rank's demo steps
     policy = model.Policy(mcfg)
-    start = "random weights"
+    fresh = ()
     if prior is None and not cfg.from_scratch:                           # the base's normalisation too
-        start = f"the base {cfg.base} ({len(load_base_weights(policy, base))} fresh tensors)"
-    else:
+        fresh = load_base_weights(policy, base)
+    elif prior is None:
         policy.set_normalization(*demos.stats())
     policy.to(device).train()                                            # before the optimiser holds its state
     ema = model.Policy(mcfg)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = 0
-    torch.manual_seed(cfg.seed + 100_003 * rank + 1)  # flow noise and times: the same in every arm of a seed,
-    if prior is not None:                              # whatever its fresh parameters drew at initialisation
+    # Flow noise and times from their own stream: the same in every arm of a seed, whatever its fresh parameters
+    # drew at initialisation.
+    torch.manual_seed(int(np.random.SeedSequence([cfg.seed, rank, 2]).generate_state(1)[0]))
+    start = "random weights" if cfg.from_scratch else f"the base {cfg.base} ({len(fresh)} fresh tensors)"
+    if prior is not None:
         policy.load_state_dict(prior["model"])
         opt.load_state_dict(prior["optimizer"])
         step = prior["step"]
@@ -558,10 +568,10 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
             if device.type == "cuda" and prior["rng"]["cuda"] is not None:
                 torch.cuda.set_rng_state_all(prior["rng"]["cuda"])
         else:  # only rank 0's streams were saved: each rank starts a fresh one, not a replay of step 0's batches
-            rng = np.random.default_rng([cfg.seed, rank, step])
-            world_rng = np.random.default_rng([cfg.seed, rank, step, 1])
+            rng = np.random.default_rng([cfg.seed, rank, 0, step])
+            world_rng = np.random.default_rng([cfg.seed, rank, 1, step])
             torch.manual_seed(int(rng.integers(2 ** 62)))
-        print(f"resumed {ckpt_path} at step {step}")
+        start = f"{ckpt_path} at step {step}"
     net = policy                                                         # what train_step calls
     if world > 1:
         # DDP broadcasts rank 0's weights, then averages gradients every step. Unused parameters are allowed: a
@@ -692,7 +702,7 @@ def main(argv=None):
         return
     write_policy(ckpt_path, os.path.join(os.path.dirname(ckpt_path), "policy.pt"))  # EMA weights, to ship
     if args["make_base"]:
-        command = "python train.py " + " ".join(sys.argv[1:] if argv is None else argv)
+        command = "python train.py " + shlex.join(sys.argv[1:] if argv is None else argv)
         sha = write_policy(ckpt_path, cfg.base, command=command)
         print(f"base: {cfg.base} ({os.path.getsize(cfg.base) / 2**20:.1f} MB), SHA-256 {sha}; fine-tune from it with "
               f"--base {cfg.base} --base-sha256 {sha}, or record it as train.BASE_SHA256 to ship it")
