@@ -46,7 +46,7 @@ import sim
 
 
 BASE_PATH = "results/base/base.pt"
-BASE_SHA256 = ""  # of the shipped base: python train.py --make-base prints it
+BASE_SHA256 = "87a958f79740de5e5ae578ed83f986c5252d0b6bbf0bff8597f51fe25f74e1ad"  # of results/base/base.pt: python train.py --make-base prints it
 AUGMENT = {"crop": 0.95, "rotate_deg": 5.0,                     # agentview only, openpi's crop-resize-rotate
            "brightness": 0.3, "contrast": 0.4, "saturation": 0.5}  # every view
 
@@ -363,7 +363,7 @@ def profile_step(cfg, weights, model_fields, steps=5):
 def augment_images(rgb, K, viewmat, rng, plain=0):
     """openpi's preprocess_observation(train=True), drawn per image: the agentview (view 0) is cropped to 95% at
     a random place, resized back and rotated by up to +-5 degrees about its centre; every view gets a colour
-    jitter (torchvision's brightness 0.3, contrast 0.4, saturation 0.5). rgb (B,V,3,H,W) in [0, 1], square.
+    jitter (torchvision's brightness 0.3, contrast 0.4, saturation 0.5, in that order). rgb (B,V,3,H,W) in [0, 1].
 
     The crop and rotation are a new pinhole camera, returned with the images so that the world tokens' rays and
     the head's unprojection stay calibrated: the crop scales the focal length by 1/0.95 and moves the principal
