@@ -58,7 +58,7 @@ AGENTVIEW = dict(azimuth=-90.0, elevation=50.0, distance=0.62, lookat=(0.0, 0.0,
 CAMERA_JITTER = dict(azimuth=3.0, elevation=2.0, distance=0.03)
 # Nominal strength of each shift per level L; a draw is U(0.8, 1.2) x nominal with a random sign.
 CAMERA_SHIFT = dict(azimuth=15.0, elevation=4.0, farther=0.15, nearer=0.05, pan=0.03, fovy=3.0)  # deg deg x x m deg
-LIGHT_SHIFT = dict(azimuth=15.0, elevation=5.0, diffuse=0.12, ambient=0.15, tint=0.08)  # deg, deg, x, x, x
+LIGHT_SHIFT = dict(azimuth=15.0, elevation=5.0, diffuse=0.18, ambient=0.22, tint=0.12, fill=0.25)  # deg deg x x x
 NOISE_SHIFT = dict(blur=1.0, motion=2.0, zoom=0.06, fog=0.18, pixel=12.0)  # sigma px, half-length px, zoom, share, std
 LAYOUT_SHIFT = 0.012  # m beyond the training region per level
 ROBOT_SHIFT = 0.03  # m: the gripper starts 0.03 (1 + L) m from home, in a random direction
@@ -257,7 +257,8 @@ class PickPlaceEnv:
                   ("crimson block", "rose dish"); with one task it tests robustness to rephrasing only, with
                   more also whether the policy still tells the named object and plate apart
       light       (light conditions) key light turned 15L deg about z and 5L deg in elevation, diffuse
-                  x(1 +- 0.12L), ambient x(1 +- 0.15L), colour tint 0.08L; from level 4 a second light
+                  x(1 +- 0.18L), ambient x(1 +- 0.22L), colour tint 0.12L; from level 4 a second light
+                  of 0.25 (L - 3)
       background  (background textures) 1: the table tinted +-20%; 2: table and floor tinted +-40%; 3: random
                   table and floor colours, none close to an object or plate colour; 4: a checker of 0.2 m squares
                   (dark squares at 80%); 5: 0.1 m squares at 60%
@@ -386,7 +387,7 @@ class PickPlaceEnv:
         m.light_diffuse[0] = np.clip(m.light_diffuse[0] * (1 + _draw(srng, s["diffuse"] * lvl)) * tint, 0, 1)
         m.light_ambient[0] = np.clip(m.light_ambient[0] * (1 + _draw(srng, s["ambient"] * lvl)), 0, 1)
         if lvl >= 4:                                                     # a second, coloured light
-            m.light_diffuse[1] = 0.15 * (lvl - 3) * srng.uniform(0.5, 1.0, 3)
+            m.light_diffuse[1] = s["fill"] * (lvl - 3) * srng.uniform(0.5, 1.0, 3)
 
     def _background(self, srng, lvl):
         m, table, floor = self.model, self.geom["table"], self.geom["floor"]

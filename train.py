@@ -378,15 +378,17 @@ def augment_images(rgb, K, viewmat, rng, plain=0):
     R = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # (B', 2, 2) image rotation
     # Output pixel p samples input pixel corner + s * (c + R^T (p - c)); affine_grid wants it in [-1, 1] units.
     grid_theta = torch.cat([s * R.transpose(1, 2), (2 * corner / W + s - 1)[..., None]], -1)  # (B', 2, 3)
-    grid = F.affine_grid(grid_theta, (len(R), 3, H, W), align_corners=False)
     rgb, K, viewmat = rgb.clone(), K.clone(), viewmat.clone()
-    rgb[plain:, 0] = F.grid_sample(rgb[plain:, 0], grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    pp = K[plain:, 0, :2, 2]                                             # (B', 2) principal point
-    K[plain:, 0, :2, :2] /= s
-    K[plain:, 0, :2, 2] = c + (R @ ((pp - corner) / s - c)[..., None])[..., 0]
-    roll = torch.eye(4).repeat(len(R), 1, 1)
-    roll[:, :2, :2] = R                                                  # the camera frame turned about its z axis
-    viewmat[plain:, 0] = roll @ viewmat[plain:, 0]
+    if plain < B:                                                        # some sample to crop and rotate
+        grid = F.affine_grid(grid_theta, (len(R), 3, H, W), align_corners=False)
+        rgb[plain:, 0] = F.grid_sample(rgb[plain:, 0], grid, mode="bilinear", padding_mode="zeros",
+                                       align_corners=False)
+        pp = K[plain:, 0, :2, 2]                                         # (B', 2) principal point
+        K[plain:, 0, :2, :2] /= s
+        K[plain:, 0, :2, 2] = c + (R @ ((pp - corner) / s - c)[..., None])[..., 0]
+        roll = torch.eye(4).repeat(len(R), 1, 1)
+        roll[:, :2, :2] = R                                              # the camera frame turned about its z axis
+        viewmat[plain:, 0] = roll @ viewmat[plain:, 0]
     u = lambda lo_hi: torch.from_numpy(rng.uniform(1 - lo_hi, 1 + lo_hi, (B, V, 1, 1, 1))).float()  # noqa: E731
     gray = lambda x: (x * torch.tensor([0.299, 0.587, 0.114])[:, None, None]).sum(2, keepdim=True)  # noqa: E731
     rgb = (rgb * u(AUGMENT["brightness"])).clamp(0, 1)
