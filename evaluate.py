@@ -220,8 +220,8 @@ def compare(paths, chart=None):
     if len(variants) > 1 and not pairs:
         raise ValueError(f"{variants[-1]!r} and {variants[0]!r} share no training seed: nothing to pair")
     head = "| condition | " + " | ".join(f"{v} ({seeds[v]} seed{'s' * (seeds[v] > 1)})" for v in variants)
-    lines = [head + (f" | {variants[-1]} - {variants[0]} (paired, {len(pairs)} seed{'s' * (len(pairs) > 1)}) |" if len(variants) > 1
-                     else " |"), "|---" * (len(variants) + 1 + (len(variants) > 1)) + "|"]
+    paired = f" | {variants[-1]} - {variants[0]} (paired, {len(pairs)} seed{'s' * (len(pairs) > 1)}) |"
+    lines = [head + (paired if len(variants) > 1 else " |"), "|---" * (len(variants) + 1 + (len(variants) > 1)) + "|"]
     for s in shifts:
         row = [f"{100 * cell[v, s][0]:.1f} ({100 * cell[v, s][1]:.0f}-{100 * cell[v, s][2]:.0f}, n={cell[v, s][3]})"
                for v in variants]

@@ -46,7 +46,8 @@ import sim
 
 
 BASE_PATH = "results/base/base.pt"
-BASE_SHA256 = "87a958f79740de5e5ae578ed83f986c5252d0b6bbf0bff8597f51fe25f74e1ad"  # of results/base/base.pt: python train.py --make-base prints it
+# SHA-256 of results/base/base.pt, as python train.py --make-base prints it; load_base refuses any other file
+BASE_SHA256 = "87a958f79740de5e5ae578ed83f986c5252d0b6bbf0bff8597f51fe25f74e1ad"
 AUGMENT = {"crop": 0.95, "rotate_deg": 5.0,                     # agentview only, openpi's crop-resize-rotate
            "brightness": 0.3, "contrast": 0.4, "saturation": 0.5}  # every view
 
@@ -104,8 +105,8 @@ class TrainConfig:
 # same scene whose seeds (500,000+) no fine-tuning demo or evaluation episode uses.
 BASE = {"variant": "pi05", "from_scratch": True, "target_readout": True, "episodes": 800, "data_seed": 500_000,
         "steps": 12000, "lr": 1e-3, "warmup": 200, "eval_episodes": 0, "out": "runs/base"}
-TINY = {"from_scratch": True, "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2, "render_horizons": 2,
-        "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0,                       # TrainConfig
+TINY = {"from_scratch": True, "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2,
+        "render_horizons": 2, "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0,  # TrainConfig
         "d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # model.ModelConfig
 NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every", "base",
               "base_sha256")
