@@ -192,7 +192,8 @@ def compare(paths, chart=None):
     """The main table from evaluation reports (JSON): success per condition for each run label (the variant and
     its recipe changes, see run_label), mean over its seeds (reports), with a 95% Wilson interval over all pooled
     episodes, and the last label minus the first paired by training seed (the seeds both have): mean +- standard
-    error over the pairs. Writes a bar chart PNG (OpenCV) when `chart` is given. Returns the table as markdown."""
+    error over the pairs; then standard success per task and the wrong-object-or-plate rate, seeds pooled. Writes
+    a bar chart PNG (OpenCV) when `chart` is given. Returns the tables as markdown."""
     reports = [json.load(open(p)) for p in paths]
     old = [p for p, r in zip(paths, reports) if "levels" not in r]
     if old:
@@ -231,6 +232,18 @@ def compare(paths, chart=None):
                                 - by_seed[variants[0]][k]["rates"][s]["success"] for k in pairs])
             diff = [f"{d.mean():+.1f}" + (f" +- {d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else "")]
         lines.append(f"| {'**Overall**' if s == 'overall' else s} | " + " | ".join(row + diff) + " |")
+    standard = {v: [e for r in reports if r["run"] == v for e in r["episodes"] if e["shift"] == "standard"]
+                for v in variants}
+    if all(standard.values()):                   # the default run's bar: each task and the wrong targets, seeds pooled
+        rate = lambda k, n: f"{100 * k / n:.0f}% ({k}/{n})" if n else "-"  # noqa: E731
+        lines += ["", "| standard, seeds pooled | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
+        for t in sim.TASKS:
+            hits = [[e["success"] for e in standard[v] if tuple(e["task"]) == t] for v in variants]
+            if any(hits):
+                lines.append(f"| {' -> '.join(t)} | " + " | ".join(rate(sum(h), len(h)) for h in hits) + " |")
+        wrong = [rate(sum(e["outcome"] in ("wrong_object", "wrong_plate") for e in standard[v]), len(standard[v]))
+                 for v in variants]
+        lines.append("| wrong object or plate | " + " | ".join(wrong) + " |")
     if chart:
         import cv2
         bar, gap, h = 20, 24, 200

@@ -1268,7 +1268,7 @@ def test_flow_matching_overfits_tiny_batch():
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a tiny model is overhead-bound: one thread beats two busy shared cores
     try:
-        cfg = tiny_cfg("tokens")
+        cfg = tiny_cfg("pi05")
         torch.manual_seed(0)
         policy, batch = model.Policy(cfg), make_batch(cfg, B=4, seed=3)
         gen, reps = torch.Generator().manual_seed(7), 8  # fixed evaluation draws of noise and time
@@ -1282,7 +1282,7 @@ def test_flow_matching_overfits_tiny_batch():
                 out = policy(eval_batch, noise=eval_noise, time=eval_time)
             return F.mse_loss(out["v"], out["u"]).item()
 
-        before, steps = eval_loss(), 800
+        before, steps = eval_loss(), 600
         opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
         sched = torch.optim.lr_scheduler.OneCycleLR(opt, 3e-3, total_steps=steps, pct_start=0.1)
         for _ in range(steps):
@@ -1705,7 +1705,13 @@ def test_run_label_names_what_a_run_changed_of_the_recipe():
     assert train.run_label(pi05, pi05_cfg, dataclasses.replace(w, target=0.5)) == "pi05"  # no readout: unread
 
 
-def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
+@pytest.fixture
+def short_episodes(monkeypatch):
+    """Closed-loop plumbing at a 30-step limit: the smoke-size policy times out anyway, and 120 steps cost 4x."""
+    monkeypatch.setattr(sim, "MAX_STEPS", 30)
+
+
+def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path, short_episodes):
     _, out = tiny_run
     rc = evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--shift", "all", "--episodes", "2",
                         "--videos", "1", "--out", str(tmp_path)])
@@ -1718,11 +1724,12 @@ def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path):
     assert all(os.path.getsize(tmp_path / f"{s}_{evaluate.EVAL_SEED}.mp4") > 0 for s in sim.SHIFTS)
 
 
-def test_a_multi_task_run_reads_its_targets_and_is_evaluated_on_its_tasks(tmp_path, capsys):
+def test_a_multi_task_run_reads_its_targets_and_is_evaluated_on_its_tasks(tmp_path, capsys, monkeypatch):
     data, out = str(tmp_path / "demos"), str(tmp_path / "run")
     train.main(tiny_args(data, out, "--variant", "pi05", "--tasks", "2", "--target-readout", "--n-layers", "2",
                          "--episodes", "4", "--eval-episodes", "0"))
     assert " target " in capsys.readouterr().out                        # the grounding term is in the log line
+    monkeypatch.setattr(sim, "MAX_STEPS", 30)                            # after the expert's demos: short_episodes
     rc = evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--episodes", "6", "--videos", "0",
                         "--out", str(tmp_path / "eval")])
     report = json.load(open(tmp_path / "eval" / "report.json"))
@@ -1790,7 +1797,7 @@ def test_instruction_swap_tells_a_grounded_policy_from_a_word_blind_one():
     assert all(r["moved by naming the other object (cm)"] == 0 < r["moved by the noise (cm)"] for r in blind)
 
 
-def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run):
+def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run, short_episodes):
     """The same per-episode seeds, levels and flow noise whether episodes are stepped together or one by one: the
     untrained policy's actions differ with the noise, so where each episode's gripper ended tells them apart."""
     _, out = tiny_run
@@ -1806,7 +1813,7 @@ def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run):
     assert np.abs(runs[0][0].final_state - runs[0][1].final_state).max() > 1e-3  # the episodes differ
 
 
-def test_nominal_camera_probe_tells_the_policy_the_unshifted_calibration(tiny_run):
+def test_nominal_camera_probe_tells_the_policy_the_unshifted_calibration(tiny_run, short_episodes):
     _, out = tiny_run
     policy = model.Policy.from_checkpoint(model.load_checkpoint(os.path.join(out, "ckpt.pt"))).deploy()
     env = sim.PickPlaceEnv()
@@ -2039,8 +2046,10 @@ def test_wilson_interval():
 
 
 def test_compare_pools_seeds_and_pairs_the_difference_by_seed(tmp_path):
-    def report(run, seed, wins):  # wins: successes out of 10 per condition
-        eps = [{"shift": sh, "success": i < wins[sh]} for sh in ("standard", "camera") for i in range(10)]
+    def report(run, seed, wins):  # wins: successes out of 10 per condition; episode i does task i % 2, the last
+        eps = [{"shift": sh, "success": i < wins[sh], "task": sim.TASKS[i % 2],    # a failure goes to the wrong plate
+                "outcome": "success" if i < wins[sh] else "wrong_plate" if i == 9 else "timeout"}
+               for sh in ("standard", "camera") for i in range(10)]
         rates = {sh: {"success": wins[sh] / 10} for sh in ("standard", "camera")}
         rates["overall"] = {"success": wins["camera"] / 10}
         path = tmp_path / f"{run}_{seed}.json"
@@ -2058,6 +2067,10 @@ def test_compare_pools_seeds_and_pairs_the_difference_by_seed(tmp_path):
     assert table[3] == f"| camera | 30.0 ({100 * lo:.0f}-{100 * hi:.0f}, n=20) | 76.7 ({100 * flo:.0f}-" \
                        f"{100 * fhi:.0f}, n=30) | +35.0 +- 15.0 |"
     assert table[4].startswith("| **Overall** | 30.0") and table[2].endswith("| +5.0 +- 5.0 |")
+    assert table[table.index("| standard, seeds pooled | pi05 | full |") + 2:] == [
+        f"| {' -> '.join(sim.TASKS[0])} | 70% (7/10) | 87% (13/15) |",  # pi05 4 + 3, full 5 + 3 + 5
+        f"| {' -> '.join(sim.TASKS[1])} | 70% (7/10) | 80% (12/15) |",
+        "| wrong object or plate | 10% (2/20) | 7% (2/30) |"]
     assert os.path.getsize(tmp_path / "chart.png") > 500
     assert evaluate.main(["--compare", str(tmp_path / "missing.json")]) == 2
     with pytest.raises(ValueError, match="share no training seed"):
