@@ -271,7 +271,8 @@ def test_tasks_are_drawn_per_episode_and_named_by_the_instruction(tmp_path):
     assert set(drawn) == set(sim.TASKS)
     assert [env.reset(seed=s, options={"shift": "camera"})[1]["task"] for s in range(40)] == drawn
     env.reset(seed=0, options={"shift": "standard"})
-    assert {sim.PickPlaceEnv(tasks=2).reset(seed=s)[1]["task"] for s in range(20)} == set(sim.TASKS[:2])
+    two = sim.PickPlaceEnv(tasks=2)                                      # one scene: each env builds a renderer
+    assert {two.reset(seed=s)[1]["task"] for s in range(20)} == set(sim.TASKS[:2])
     for seed in range(8):
         _, info = env.reset(seed=seed)
         obj, plate = info["task"]
@@ -291,7 +292,7 @@ def test_tasks_are_drawn_per_episode_and_named_by_the_instruction(tmp_path):
     with pytest.raises(ValueError, match="tasks must be an integer in 1..4"):
         sim.PickPlaceEnv(tasks=5)
     with pytest.raises(ValueError, match=r"task must be an integer in 0..1 \(this scene's tasks\), got 2"):
-        sim.PickPlaceEnv(tasks=2).reset(seed=0, options={"task": 2})
+        two.reset(seed=0, options={"task": 2})
 
 
 def test_sim_bad_input():
