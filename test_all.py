@@ -1283,9 +1283,9 @@ def test_flow_matching_overfits_tiny_batch():
                 out = policy(eval_batch, noise=eval_noise, time=eval_time)
             return F.mse_loss(out["v"], out["u"]).item()
 
-        before, steps = eval_loss(), 600
-        opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
-        sched = torch.optim.lr_scheduler.OneCycleLR(opt, 3e-3, total_steps=steps, pct_start=0.1)
+        before, steps = eval_loss(), 500
+        opt = torch.optim.AdamW(policy.parameters(), lr=5e-3)
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, 5e-3, total_steps=steps, pct_start=0.1)
         for _ in range(steps):
             out = policy(batch)  # random noise and Beta time: the real flow-matching objective
             loss = F.mse_loss(out["v"], out["u"])
