@@ -192,8 +192,9 @@ def compare(paths, chart=None):
     """The main table from evaluation reports (JSON): success per condition for each run label (the variant and
     its recipe changes, see run_label), mean over its seeds (reports), with a 95% Wilson interval over all pooled
     episodes, and the last label minus the first paired by training seed (the seeds both have): mean +- standard
-    error over the pairs; then standard success per task and the wrong-object-or-plate rate, seeds pooled. Writes
-    a bar chart PNG (OpenCV) when `chart` is given. Returns the tables as markdown."""
+    error over the pairs; with three labels or more, every later label minus the first, paired the same way (the
+    ablation table); then standard success per task and the wrong-object-or-plate rate, seeds pooled. Writes a
+    bar chart PNG (OpenCV) when `chart` is given. Returns the tables as markdown."""
     reports = [json.load(open(p)) for p in paths]
     old = [p for p, r in zip(paths, reports) if "levels" not in r]
     if old:
@@ -217,21 +218,29 @@ def compare(paths, chart=None):
     twice = [v for v in variants if len(by_seed[v]) < seeds[v]]
     if twice:
         raise ValueError(f"{twice[0]!r} has two reports of one training seed: pass each run once")
-    pairs = sorted(set(by_seed[variants[0]]) & set(by_seed[variants[-1]]))
-    if len(variants) > 1 and not pairs:
+    pairs = {v: sorted(set(by_seed[variants[0]]) & set(by_seed[v])) for v in variants[1:]}
+    if len(variants) > 1 and not pairs[variants[-1]]:
         raise ValueError(f"{variants[-1]!r} and {variants[0]!r} share no training seed: nothing to pair")
+
+    def paired(v, s):  # label v minus the first label on condition s, seed by seed: "mean +- standard error"
+        d = 100 * np.array([by_seed[v][k]["rates"][s]["success"] - by_seed[variants[0]][k]["rates"][s]["success"]
+                            for k in pairs[v]])
+        if not len(d):
+            return "-"
+        return f"{d.mean():+.1f}" + (f" +- {d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else "")
     head = "| condition | " + " | ".join(f"{v} ({seeds[v]} seed{'s' * (seeds[v] > 1)})" for v in variants)
-    paired = f" | {variants[-1]} - {variants[0]} (paired, {len(pairs)} seed{'s' * (len(pairs) > 1)}) |"
-    lines = [head + (paired if len(variants) > 1 else " |"), "|---" * (len(variants) + 1 + (len(variants) > 1)) + "|"]
+    n = len(pairs[variants[-1]]) if len(variants) > 1 else 0
+    last = f" | {variants[-1]} - {variants[0]} (paired, {n} seed{'s' * (n > 1)}) |"
+    lines = [head + (last if n else " |"), "|---" * (len(variants) + 1 + bool(n)) + "|"]
     for s in shifts:
         row = [f"{100 * cell[v, s][0]:.1f} ({100 * cell[v, s][1]:.0f}-{100 * cell[v, s][2]:.0f}, n={cell[v, s][3]})"
                for v in variants]
-        diff = []
-        if len(variants) > 1:
-            d = 100 * np.array([by_seed[variants[-1]][k]["rates"][s]["success"]
-                                - by_seed[variants[0]][k]["rates"][s]["success"] for k in pairs])
-            diff = [f"{d.mean():+.1f}" + (f" +- {d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else "")]
+        diff = [paired(variants[-1], s)] if n else []
         lines.append(f"| {'**Overall**' if s == 'overall' else s} | " + " | ".join(row + diff) + " |")
+    if len(variants) > 2:                        # the ablation table: every label against the first, paired by seed
+        lines += ["", f"| minus {variants[0]}, paired by seed | seeds | " + " | ".join(shifts) + " |",
+                  "|---" * (len(shifts) + 2) + "|"]
+        lines += [f"| {v} | {len(pairs[v])} | " + " | ".join(paired(v, s) for s in shifts) + " |" for v in variants[1:]]
     standard = {v: [e for r in reports if r["run"] == v for e in r["episodes"] if e["shift"] == "standard"]
                 for v in variants}
     if all(standard.values()):                   # the default run's bar: each task and the wrong targets, seeds pooled

@@ -4,8 +4,8 @@
   L_cur  the Current World G_t rendered with the cameras of t against the observation at t (eq:current_objective):
          RGB (L1 + D-SSIM), metric depth and alpha on valid pixels, and a scale regulariser.
   L_fut  each Future World G_{t+h} rendered with the cameras of t+h against the observation at t+h (RGB, depth),
-         the 3D flow of each Gaussian against the exact flow of its source pixel (L_flow) and, for gated futures,
-         static consistency (L_stat) (eq:future_objective).
+         the 3D motion of each Gaussian against the exact flow of its source pixel (L_flow) and, for gated futures,
+         static consistency (L_stat), both squared errors in dm^2 (eq:future_objective).
   L_target  with ModelConfig.target_readout only (not in the paper): the named object's and plate's world
          positions read out of the words' states, squared error in decimetres, a grounding auxiliary.
 
@@ -33,8 +33,8 @@ class LossWeights:
     alpha: float = 0.5     # lambda_alpha, coverage: valid pixels must be opaque (current only, as in the paper)
     reg: float = 0.1       # lambda_reg, penalty on Gaussian scales above reg_scale (keeps splats local)
     reg_scale: float = 0.05  # metres, the scale above which lambda_reg penalises
-    flow: float = 10.0     # lambda_flow, L1 in metres between m * delta_mu and the exact 3D flow (flows are cm)
-    stat: float = 10.0     # lambda_stat, |m * delta_mu| on pixels whose body did not move (gated futures only)
+    flow: float = 10.0     # lambda_flow, squared error in dm^2 between m * delta_mu and the exact 3D flow
+    stat: float = 10.0     # lambda_stat, |m * delta_mu|^2 in dm^2 on pixels whose body did not move (gated only)
     target: float = 1.0    # grounding auxiliary (not in the paper), with ModelConfig.target_readout only
 
     def __post_init__(self):
@@ -46,6 +46,14 @@ class LossWeights:
 
 
 GAUSS = ("means", "quats", "scales", "opacities", "sh")
+FLOW_UNIT = 0.1  # metres: motion errors are squared in decimetres, so L_flow starts near L_act's size
+
+
+def motion_error(motion, flow):
+    """|motion - flow|^2 in dm^2 per Gaussian, (...,3) -> (...). Squared, not L1: a Gaussian that the head cannot
+    yet tell apart from static ones then predicts its mean motion, where L1's optimum, the median, is exactly 0
+    whenever fewer than half of such Gaussians move (results/README.md, "A future that moves")."""
+    return ((motion - flow) / FLOW_UNIT).pow(2).sum(-1)
 
 
 def gaussian_window(size=11, sigma=1.5):
@@ -133,10 +141,10 @@ def future_loss(future, tgt, w):
     if future["motion"] is not None:                                     # residual futures: coupled, full
         motion = future["motion"][:, slot]                               # (R, Hr, N, 3) m * delta_mu
         moving = tgt["flow_valid"] & ok[..., None]                       # (R, Hr, N)
-        terms["flow"] = masked_mean((motion - tgt["flow"]).abs().sum(-1), moving)  # L_flow
+        terms["flow"] = masked_mean(motion_error(motion, tgt["flow"]), moving)  # L_flow
         loss = loss + w.flow * terms["flow"]
         if future["gate"] is not None:                                   # static consistency needs the gate m
-            terms["stat"] = masked_mean(motion.abs().sum(-1), moving & tgt["static"])  # L_stat
+            terms["stat"] = masked_mean(motion_error(motion, 0), moving & tgt["static"])  # L_stat
             loss = loss + w.stat * terms["stat"]
     return loss, terms, images
 

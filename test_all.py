@@ -1431,13 +1431,14 @@ def test_flow_and_static_terms_against_hand_computed_values():
     assert float(losses.future_loss(fut, tgt, w)[1]["flow"]) == 0        # m * delta_mu equals the exact flow
     tgt["flow"] = motion + 0.01
     _, terms, _ = losses.future_loss(fut, tgt, w)
-    assert abs(float(terms["flow"]) - 0.03) < 1e-6                       # L1 over xyz: 3 x 1 cm
+    assert abs(float(terms["flow"]) - 0.03) < 1e-5                       # over xyz: 3 x (1 cm = 0.1 dm)^2
     pick = tgt["flow_valid"] & tgt["static"]
-    assert abs(float(terms["stat"]) - float(motion.abs().sum(-1)[pick].mean())) < 1e-7
+    stat = lambda: float((motion * 10).pow(2).sum(-1)[pick].mean())     # noqa: E731  dm^2
+    assert abs(float(terms["stat"]) - stat()) < 1e-6
     tgt["horizon_valid"][0, 0] = False                                   # t+h past the episode: not supervised
     _, terms, _ = losses.future_loss(fut, tgt, w)
     pick[0, 0] = False
-    assert abs(float(terms["stat"]) - float(motion.abs().sum(-1)[pick].mean())) < 1e-7
+    assert abs(float(terms["stat"]) - stat()) < 1e-6
     tgt["horizon_valid"][:] = False                                      # no valid horizon: nothing rendered
     loss, terms, images = losses.future_loss(fut, tgt, w)
     assert images is None and set(terms) == {"flow", "stat"} and float(loss) == 0
@@ -1568,7 +1569,8 @@ def test_fine_tuning_starts_from_the_base_and_paired_arms_draw_the_same_batches(
     for run in ("pi05", "full"):
         monkeypatch.setattr(torch, "randn_like", lambda x, _r=run: noise.setdefault(_r, []).append(torch_randn(x))
                             or noise[_r][-1])
-        train.main(tiny_args(data, str(tmp_path / run), "--variant", run, "--eval-episodes", "0", *flags))
+        train.main(tiny_args(data, str(tmp_path / run), "--variant", run, "--eval-episodes", "0", *flags,
+                             *(("--fresh-lr-scale", "10") if run == "full" else ())))
     assert loaded == ["pi05", "full"] and len(seen["pi05"]) == len(seen["full"]) == train.TINY["steps"]
     for (i0, r0), (i1, r1) in zip(seen["pi05"], seen["full"]):         # same samples, same augmentation
         assert np.array_equal(i0, i1) and torch.equal(r0, r1)
@@ -1576,6 +1578,12 @@ def test_fine_tuning_starts_from_the_base_and_paired_arms_draw_the_same_batches(
     assert all(torch.equal(a, b) for a, b in zip(noise["pi05"], noise["full"]))  # and the same flow noise
     ckpt = model.load_checkpoint(str(tmp_path / "full" / "ckpt.pt"))
     assert ckpt["train_config"]["base_sha256"] == sha and not ckpt["train_config"]["from_scratch"]
+    policy = model.Policy.from_checkpoint(ckpt)
+    rest, own = ckpt["optimizer"]["param_groups"]                       # the new parts learn in a group of their own
+    assert len(own["params"]) == len([k for k, _ in policy.named_parameters() if k.startswith(("world.", "head."))])
+    assert len(rest["params"]) + len(own["params"]) == len(list(policy.parameters())) and policy.head is not None
+    assert all(torch.equal(ckpt["ema"][k], v) for k, v in ckpt["model"].items() if k.startswith("head."))
+    assert own["peak"] == pytest.approx(10 * rest["peak"]) and own["lr"] == pytest.approx(10 * rest["lr"])
     assert evaluate.report_meta(ckpt, "x")["base_sha256"] == sha
 
 
@@ -2073,6 +2081,10 @@ def test_compare_pools_seeds_and_pairs_the_difference_by_seed(tmp_path):
         f"| {' -> '.join(sim.TASKS[1])} | 70% (7/10) | 80% (12/15) |",
         "| wrong object or plate | 10% (2/20) | 7% (2/30) |"]
     assert os.path.getsize(tmp_path / "chart.png") > 500
+    rows = evaluate.compare(paths + [report("tokens", 1, {"standard": 7, "camera": 1})]).splitlines()
+    at = rows.index("| minus pi05, paired by seed | seeds | standard | camera | overall |")
+    assert rows[at + 2:at + 4] == ["| full | 2 | +5.0 +- 5.0 | +35.0 +- 15.0 | +35.0 +- 15.0 |",
+                                   "| tokens | 1 | +10.0 | -30.0 | -30.0 |"]         # the ablation table
     assert evaluate.main(["--compare", str(tmp_path / "missing.json")]) == 2
     with pytest.raises(ValueError, match="share no training seed"):
         evaluate.compare([paths[0], paths[4]])

@@ -66,10 +66,11 @@ class TrainConfig:
     steps: int = 2000            # optimiser steps
     batch_size: int = 32         # samples per optimiser step
     lr: float = 3e-4             # AdamW peak learning rate, linear warmup then cosine decay to a tenth
+    fresh_lr_scale: float = 10.0  # fine-tuning: peak lr of the parts the base lacks (world tokens, head) / lr
     warmup: int = 100            # warmup steps
     weight_decay: float = 0.01   # AdamW weight decay
     grad_clip: float = 1.0       # max gradient norm, of the policy and of the head each on its own
-    ema: float = 0.999           # decay of the weight EMA used for evaluation
+    ema: float = 0.999           # decay of the weight EMA used for evaluation (the head: its latest weights)
     augment: bool = True         # openpi's image augmentation of the policy's input (augment_images)
     render_batch: int = 4        # samples of the batch whose worlds are decoded and rendered each step
     render_horizons: int = 1     # horizon slots rendered each step (drawn at random)
@@ -95,7 +96,7 @@ class TrainConfig:
             if not math.isfinite(value) or value < lo or (hi is not None and value > hi):
                 want = f">= {lo}" if hi is None else f"in {lo}..{hi}"
                 raise ValueError(f"{name} must be {want}, got {value}")
-        for name in ("lr", "grad_clip"):
+        for name in ("lr", "fresh_lr_scale", "grad_clip"):
             if not 0 < getattr(self, name) < math.inf:
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
 
@@ -112,7 +113,8 @@ NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "
               "base_sha256")
 HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "detach_image_features",
              "fine_image_features", "field_size", "field_dim", "depth_min", "depth_max", "scale_log_range")
-TOKENS_ONLY = ("camera_frame_rays", "world_reads_sg", "n_state_tokens", "n_pred_tokens", "horizons")
+TOKENS_ONLY = ("camera_frame_rays", "world_reads_sg", "n_state_tokens", "n_pred_tokens", "horizons",
+               "fresh_lr_scale")
 
 
 def collect_demos(cfg, episodes=None, verbose=False):
@@ -482,11 +484,11 @@ def write_policy(ckpt_path, path, **more):
         return hashlib.sha256(f.read()).hexdigest()
 
 
-def lr_at(step, cfg):
+def lr_at(step, cfg, peak):
     if step < cfg.warmup:
-        return cfg.lr * (step + 1) / cfg.warmup
+        return peak * (step + 1) / cfg.warmup
     progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
-    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+    return peak * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
 def distributed(device):
@@ -554,7 +556,11 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
         policy.set_normalization(*demos.stats())
     policy.to(device).train()                                            # before the optimiser holds its state
     ema = model.Policy(mcfg)
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    params = dict(policy.named_parameters())                             # fine-tuning: the parts the base lacks
+    new = [k for k in params if not cfg.from_scratch and k.startswith(("world.", "head."))]  # learn faster
+    groups = [{"params": [p for k, p in params.items() if k not in new], "peak": cfg.lr},
+              {"params": [params[k] for k in new], "peak": cfg.lr * cfg.fresh_lr_scale}]
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = 0
     # Flow noise and times from their own stream: the same in every arm of a seed, whatever its fresh parameters
     # drew at initialisation.
@@ -602,7 +608,7 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
     while step < cfg.steps:
         t0 = time.time()
         for group in opt.param_groups:
-            group["lr"] = lr_at(step, cfg)
+            group["lr"] = lr_at(step, cfg, group["peak"])
         try:
             loss, terms = train_step(net, opt, demos, cfg, weights, rng, device, shard, cfg.batch_size // world,
                                      world_rng)
@@ -610,8 +616,9 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
             last = f"{ckpt_path} (step {saved['step']})" if saved["step"] is not None else "none yet"
             raise SystemExit(f"training stopped at step {step + 1}: {e}. Last good checkpoint: {last}") from e
         with torch.no_grad():
-            for e, p in zip(ema.state_dict().values(), policy.state_dict().values()):
-                e.copy_(e * cfg.ema + p * (1 - cfg.ema) if e.is_floating_point() else p)
+            for (k, e), p in zip(ema.state_dict().items(), policy.state_dict().values()):
+                decay = 0.0 if k.startswith("head.") else cfg.ema  # the head is not deployed: not averaged
+                e.copy_(e * decay + p * (1 - decay) if e.is_floating_point() else p)
         step += 1
         if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps):
             checkpoint()
