@@ -1429,9 +1429,9 @@ def test_flow_and_static_terms_against_hand_computed_values():
     motion = fut["motion"][:, [1, 3]]                                    # (R, Hr, N, 3) m * delta_mu
     tgt["flow"] = motion.clone()
     assert float(losses.future_loss(fut, tgt, w)[1]["flow"]) == 0        # m * delta_mu equals the exact flow
-    tgt["flow"] = motion + 0.01
+    tgt["flow"] = motion + 0.02
     _, terms, _ = losses.future_loss(fut, tgt, w)
-    assert abs(float(terms["flow"]) - 0.03) < 1e-5                       # over xyz: 3 x (1 cm = 0.1 dm)^2
+    assert abs(float(terms["flow"]) - 0.12) < 1e-5                       # over xyz: 3 x (2 cm = 0.2 dm)^2
     pick = tgt["flow_valid"] & tgt["static"]
     stat = lambda: float((motion * 10).pow(2).sum(-1)[pick].mean())     # noqa: E731  dm^2
     assert abs(float(terms["stat"]) - stat()) < 1e-6
@@ -1583,6 +1583,7 @@ def test_fine_tuning_starts_from_the_base_and_paired_arms_draw_the_same_batches(
     assert len(own["params"]) == len([k for k, _ in policy.named_parameters() if k.startswith(("world.", "head."))])
     assert len(rest["params"]) + len(own["params"]) == len(list(policy.parameters())) and policy.head is not None
     assert all(torch.equal(ckpt["ema"][k], v) for k, v in ckpt["model"].items() if k.startswith("head."))
+    assert not all(torch.equal(ckpt["ema"][k], v) for k, v in ckpt["model"].items() if not k.startswith("head."))
     assert own["peak"] == pytest.approx(10 * rest["peak"]) and own["lr"] == pytest.approx(10 * rest["lr"])
     assert evaluate.report_meta(ckpt, "x")["base_sha256"] == sha
 

@@ -65,8 +65,8 @@ class TrainConfig:
     tasks: int = 4               # the scene's tasks, sim.TASKS[:tasks], chosen by the instruction (evaluation too)
     steps: int = 2000            # optimiser steps
     batch_size: int = 32         # samples per optimiser step
-    lr: float = 3e-4             # AdamW peak learning rate, linear warmup then cosine decay to a tenth
-    fresh_lr_scale: float = 10.0  # fine-tuning: peak lr of the parts the base lacks (world tokens, head) / lr
+    lr: float = 3e-4             # AdamW peak lr of the base's parts, linear warmup then cosine decay to a tenth
+    fresh_lr_scale: float = 10.0  # fine-tuning: peak lr (so weight decay) of the parts the base lacks / lr
     warmup: int = 100            # warmup steps
     weight_decay: float = 0.01   # AdamW weight decay
     grad_clip: float = 1.0       # max gradient norm, of the policy and of the head each on its own
@@ -257,8 +257,8 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
 
 def clip_gradients(policy, max_norm):
     """Clip the policy's and the training-only head's gradient norms each on its own. One global norm would let
-    the head's L1 motion terms (whose gradient does not shrink near the optimum) scale down the policy's step; the
-    head's gradient into the backbone counts with the policy."""
+    the head's motion terms (lambda 10, large while the head is fresh) scale down the policy's step; the head's
+    gradient into the backbone counts with the policy."""
     head = {id(p) for p in policy.head.parameters()} if policy.head is not None else set()
     for group in ([p for p in policy.parameters() if id(p) not in head],
                   [p for p in policy.parameters() if id(p) in head]):
@@ -474,9 +474,9 @@ def load_base_weights(policy, base):
 
 
 def write_policy(ckpt_path, path, **more):
-    """The trained policy of ckpt_path as a file to ship: its EMA weights (the head included, for --visualize)
-    and configs, no optimiser state or raw weights, so a third of the size. evaluate.py reads it like a
-    checkpoint. more: entries to add (the base's command). Written atomically; returns its SHA-256."""
+    """The trained policy of ckpt_path as a file to ship: its evaluation weights (the policy's EMA, the head's
+    latest, for --visualize) and configs, no optimiser state or raw weights, so a third of the size. evaluate.py
+    reads it like a checkpoint. more: entries to add (the base's command). Written atomically; returns its SHA-256."""
     ckpt = model.load_checkpoint(ckpt_path)
     save_checkpoint(path, **{k: ckpt[k] for k in ("model_config", "train_config", "loss_weights", "run", "step",
                                                   "ema")}, **more)
@@ -710,7 +710,7 @@ def main(argv=None):
     ckpt_path, _ = train(cfg, weights, model_fields, resume=args["resume"], base=base)
     if int(os.environ.get("RANK", "0")) != 0:
         return
-    write_policy(ckpt_path, os.path.join(os.path.dirname(ckpt_path), "policy.pt"))  # EMA weights, to ship
+    write_policy(ckpt_path, os.path.join(os.path.dirname(ckpt_path), "policy.pt"))  # evaluation weights, to ship
     if args["make_base"]:
         command = "python train.py " + shlex.join(sys.argv[1:] if argv is None else argv)
         sha = write_policy(ckpt_path, cfg.base, command=command)
