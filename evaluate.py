@@ -227,7 +227,8 @@ def compare(paths, chart=None):
                             for k in pairs[v]])
         if not len(d):
             return "-"
-        return f"{d.mean():+.1f}" + (f" +- {d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else "")
+        mean = round(d.mean(), 1) + 0.0                                  # + 0.0: -0.0 prints as +0.0
+        return f"{mean:+.1f}" + (f" +- {d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else "")
     head = "| condition | " + " | ".join(f"{v} ({seeds[v]} seed{'s' * (seeds[v] > 1)})" for v in variants)
     n = len(pairs[variants[-1]]) if len(variants) > 1 else 0
     last = f" | {variants[-1]} - {variants[0]} (paired, {n} seed{'s' * (n > 1)}) |"
