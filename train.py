@@ -419,6 +419,7 @@ def save_checkpoint(path, **ckpt):
 
 
 REMAKE_BASE = "python train.py --make-base"
+NEW_PARTS = ("world.", "head.")  # names of the parts a pi05 base lacks: the world tokens and the head
 
 
 def load_base(path, sha256):
@@ -465,7 +466,7 @@ def load_base_weights(policy, base):
     unused = [k for k in theirs if k not in mine and not (k.startswith("target_head.") and policy.target_head is None)]
     wrong = [k for k in theirs if k in mine and mine[k].shape != theirs[k].shape]
     fresh = [k for k in mine if k not in theirs]
-    missing = [k for k in fresh if not k.startswith(("world.", "head."))]
+    missing = [k for k in fresh if not k.startswith(NEW_PARTS)]
     if unused or wrong or missing:
         raise ValueError(f"the base does not fit this code's model (unused {unused[:2]}, other shapes {wrong[:2]}, "
                          f"missing {missing[:2]}); re-make it with: {REMAKE_BASE}")
@@ -557,9 +558,9 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
     policy.to(device).train()                                            # before the optimiser holds its state
     ema = model.Policy(mcfg)
     params = dict(policy.named_parameters())                             # fine-tuning: the parts the base lacks
-    new = [k for k in params if not cfg.from_scratch and k.startswith(("world.", "head."))]  # learn faster
+    new = {k for k in params if not cfg.from_scratch and k.startswith(NEW_PARTS)}  # learn faster
     groups = [{"params": [p for k, p in params.items() if k not in new], "peak": cfg.lr},
-              {"params": [params[k] for k in new], "peak": cfg.lr * cfg.fresh_lr_scale}]
+              {"params": [p for k, p in params.items() if k in new], "peak": cfg.lr * cfg.fresh_lr_scale}]
     opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = 0
     # Flow noise and times from their own stream: the same in every arm of a seed, whatever its fresh parameters
