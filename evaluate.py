@@ -1,10 +1,12 @@
-"""Closed-loop evaluation of a trained policy under the LIBERO-Plus style shifts.
+"""Closed-loop evaluation of a trained policy under the LIBERO-Plus style shifts, and what a reader looks at.
 
     python evaluate.py --shift layout            # 50 episodes over levels 1-5, success with a 95% Wilson interval
     python evaluate.py --shift all               # standard + the seven shifts, a table like the paper's
     python evaluate.py --shift all --expert      # the scripted expert in the policy's place
-    python evaluate.py --visualize               # decoded-world figure (variants with a head)
+    python evaluate.py --visualize               # decoded-world figure and its errors (variants with a head)
+    python evaluate.py --probe                   # how far camera, light, background move features and actions
     python evaluate.py --latency                 # one action chunk, deployed policy vs a pi05 policy
+    python evaluate.py --compare <report.json>.. # the main table from reports, paired by training seed
 
 The policy is deployed first (policy.deploy(): no World Representation Head, no renderer). It predicts an
 action chunk of H_a steps and executes the first --exec-steps of them before predicting again (receding
@@ -12,6 +14,7 @@ horizon). A shift's score pools its levels 1-5, as LIBERO-Plus scores a dimensio
 1 + i % 5 with seed --seed + i. The episodes of a condition are stepped together, one batched policy call for
 all live episodes; each draws its flow noise from its own generator, so batching changes no episode's draws.
 Test seeds start at 1,000,000 (final tables), validation seeds at 2,000,000 (every recipe and calibration).
+Everything is written under --out (default runs/<the checkpoint's folder name>/<what>).
 """
 import argparse
 import json
@@ -30,6 +33,7 @@ import sim
 EVAL_SEED = 1_000_000  # test seeds, for final tables; every recipe and calibration choice uses VAL_SEED
 VAL_SEED = 2_000_000
 LEVELS = (1, 2, 3, 4, 5)
+DEFAULT_CKPT = "runs/full/ckpt.pt"  # python train.py writes it
 EXEC_STEPS = 2  # actions run per chunk: standard success on validation seeds with benchmark v1 was 29, 28, 26 and
 # 15 of 30 for 1, 2, 4, 8; 2 is within noise of 1 at half the inference
 
@@ -70,10 +74,9 @@ class Episode:
         return terminated or truncated
 
 
-def run_condition(envs, policy, shift, episodes, seed, levels, exec_steps, videos=0, progress=None, nominal=None):
+def run_condition(envs, policy, shift, episodes, seed, levels, exec_steps, videos=0, progress=None):
     """Every episode of one condition, up to len(envs) at a time: one batched policy call per chunk for all live
-    episodes (policy None: the scripted expert, one action per call). nominal: (K, viewmat) of the agentview given
-    to the policy in place of the true one (a probe: only the world tokens read it). Returns the Episodes in order."""
+    episodes (policy None: the scripted expert, one action per call). Returns the Episodes in order."""
     queue, live, done = list(range(episodes)), [], []
     device = next(policy.parameters()).device if policy is not None else "cpu"
     while queue or live:
@@ -86,10 +89,7 @@ def run_condition(envs, policy, shift, episodes, seed, levels, exec_steps, video
         else:
             cfg = policy.cfg
             noise = torch.stack([torch.randn(cfg.chunk, cfg.action_dim, generator=ep.noise) for ep in live])
-            batch = obs_to_batch([ep.obs for ep in live], device)
-            if nominal is not None:
-                batch["K"][:, 0], batch["viewmat"][:, 0] = (torch.from_numpy(x).to(device) for x in nominal)
-            chunks = policy.sample_actions(batch, noise.to(device))
+            chunks = policy.sample_actions(obs_to_batch([ep.obs for ep in live], device), noise.to(device))
             chunks = chunks.cpu().numpy()[:, :exec_steps]                # (B, exec_steps, 4)
         for ep, chunk in zip(list(live), chunks):                        # only the chunk's last obs is read
             if any(ep.step(a, observe=policy is not None and j == len(chunk) - 1) for j, a in enumerate(chunk)):
@@ -116,34 +116,30 @@ def write_video(path, frames, success, fps=10):
 
 
 def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos=3, batch=50, progress=True,
-             meta=None, nominal_camera=False, tasks=1):
+             meta=None, tasks=1):
     """Run `episodes` episodes per shift over `levels`, `batch` at a time, in a scene of `tasks` tasks (as the
     policy was trained); returns the report dict (also written as JSON, with videos). policy None: the scripted
-    expert. nominal_camera: the policy is told the unshifted agentview calibration whatever the shift (a probe of
-    the world tokens' calibration input)."""
+    expert. The progress counter rewrites one line on a terminal and prints a whole line per condition elsewhere."""
     os.makedirs(out_dir, exist_ok=True)
     size = policy.cfg.image_size if policy is not None else 64
     envs = [sim.PickPlaceEnv(image_size=size, tasks=tasks) for _ in range(max(1, min(batch, episodes)))]
-    nominal = None
-    if nominal_camera:                                                   # evaluation cameras are not jittered
-        envs[0].reset(seed=seed)
-        nominal = tuple(x[0] for x in envs[0].cameras())
-    records = []
+    records, tty = [], sys.stdout.isatty()
     for shift in shifts:
         lv = [None] if shift == "standard" else list(levels)            # standard has no strength
-        show = (lambda d: print(f"\r{shift}: {len(d)}/{episodes} episodes, {sum(e.info['success'] for e in d)} "
-                                f"successes", end="", flush=True)) if progress else None
-        for ep in run_condition(envs, policy, shift, episodes, seed, lv, exec_steps, videos, show, nominal):
+        count = lambda d: f"{shift}: {len(d)}/{episodes} episodes, {sum(e.info['success'] for e in d)} successes"
+        show = (lambda d: print("\r" + count(d), end="", flush=True)) if progress and tty else None
+        done = run_condition(envs, policy, shift, episodes, seed, lv, exec_steps, videos, show)
+        for ep in done:
             records.append({"seed": ep.seed, "shift": shift, "level": ep.level, "task": list(ep.task),
                             "success": bool(ep.info["success"]), "outcome": ep.info["outcome"], "steps": ep.steps})
             if ep.frames:
                 write_video(os.path.join(out_dir, f"{shift}_{ep.seed}.mp4"), ep.frames, ep.info["success"])
         if progress:
-            print()
+            print("" if tty else count(done), flush=True)
     for env in envs:
         env.renderer.close()
     report = {**(meta or {}), "episodes": records, "rates": rates(records, shifts), "levels": list(levels),
-              "exec_steps": exec_steps, "nominal_camera": nominal_camera, "tasks": tasks}
+              "exec_steps": exec_steps, "tasks": tasks}
     tmp = os.path.join(out_dir, "report.json.tmp")
     with open(tmp, "w") as f:
         json.dump(report, f, indent=1)
@@ -190,143 +186,116 @@ def print_table(report):
 
 def compare(paths, chart=None):
     """The main table from evaluation reports (JSON): success per condition for each run label (the variant and
-    its recipe changes, see run_label), mean over its seeds (reports), with a 95% Wilson interval over all pooled
-    episodes, and the last label minus the first paired by training seed (the seeds both have): mean +- standard
-    error over the pairs; with three labels or more, every later label minus the first, paired the same way (the
-    ablation table); then standard success per task and the wrong-object-or-plate rate, seeds pooled. Writes a
-    bar chart PNG (OpenCV) when `chart` is given. Returns the tables as markdown."""
+    its recipe changes, see train.run_label), mean over its seeds (reports), with a 95% Wilson interval over all
+    pooled episodes, and the last label minus the first paired by training seed (the seeds both have): mean +-
+    standard error over the pairs; with three labels or more, every later label minus the first, paired the same
+    way (the ablation table); then standard success per task and the wrong-object-or-plate rate, seeds pooled.
+    Writes a bar chart PNG with the Wilson intervals when `chart` is given. Returns the tables as markdown."""
     reports = [json.load(open(p)) for p in paths]
-    old = [p for p, r in zip(paths, reports) if "levels" not in r]
-    if old:
-        raise ValueError(f"{old[0]} is a report of the first benchmark (one level); re-evaluate its checkpoint")
     protocol = {(tuple(r["levels"]), r["exec_steps"]) for r in reports}
     if len(protocol) > 1:
         raise ValueError(f"reports of different protocols (levels, exec_steps) {sorted(protocol)} cannot be pooled")
     variants = list(dict.fromkeys(r["run"] for r in reports))           # first-seen order
     shifts = [s for s in [*sim.SHIFTS, "overall"] if all(s in r["rates"] for r in reports)]
+    pooled = [x for x in shifts if x not in ("standard", "overall")] or ["standard"]  # as evaluate() pools
     cell = {}
     for v in variants:
         mine = [r for r in reports if r["run"] == v]
         for s in shifts:
-            pooled = [x for x in shifts if x not in ("standard", "overall")] or ["standard"]  # as evaluate() pools
-            eps = [e["success"] for r in mine for e in r["episodes"]
-                   if e["shift"] in (pooled if s == "overall" else [s])]
-            cell[v, s] = (np.mean([r["rates"][s]["success"] for r in mine]), *wilson(sum(eps), len(eps)),
-                          len(eps), len(mine))
-    seeds = {v: cell[v, shifts[0]][4] for v in variants}
+            kept = pooled if s == "overall" else [s]
+            eps = [e["success"] for r in mine for e in r["episodes"] if e["shift"] in kept]
+            cell[v, s] = (np.mean([r["rates"][s]["success"] for r in mine]), *wilson(sum(eps), len(eps)), len(eps))
     by_seed = {v: {r["train_seed"]: r for r in reports if r["run"] == v} for v in variants}
-    twice = [v for v in variants if len(by_seed[v]) < seeds[v]]
+    twice = [v for v in variants if len(by_seed[v]) < sum(r["run"] == v for r in reports)]
     if twice:
         raise ValueError(f"{twice[0]!r} has two reports of one training seed: pass each run once")
     pairs = {v: sorted(set(by_seed[variants[0]]) & set(by_seed[v])) for v in variants[1:]}
     if len(variants) > 1 and not pairs[variants[-1]]:
         raise ValueError(f"{variants[-1]!r} and {variants[0]!r} share no training seed: nothing to pair")
-
-    def paired(v, s):  # label v minus the first label on condition s, seed by seed: "mean +- standard error"
-        d = 100 * np.array([by_seed[v][k]["rates"][s]["success"] - by_seed[variants[0]][k]["rates"][s]["success"]
-                            for k in pairs[v]])
-        if not len(d):
-            return "-"
-        mean = round(d.mean(), 1) + 0.0                                  # + 0.0: -0.0 prints as +0.0
-        return f"{mean:+.1f}" + (f" +- {d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else "")
-    head = "| condition | " + " | ".join(f"{v} ({seeds[v]} seed{'s' * (seeds[v] > 1)})" for v in variants)
-    n = len(pairs[variants[-1]]) if len(variants) > 1 else 0
-    last = f" | {variants[-1]} - {variants[0]} (paired, {n} seed{'s' * (n > 1)}) |"
-    lines = [head + (last if n else " |"), "|---" * (len(variants) + 1 + bool(n)) + "|"]
-    for s in shifts:
-        row = [f"{100 * cell[v, s][0]:.1f} ({100 * cell[v, s][1]:.0f}-{100 * cell[v, s][2]:.0f}, n={cell[v, s][3]})"
-               for v in variants]
-        diff = [paired(variants[-1], s)] if n else []
-        lines.append(f"| {'**Overall**' if s == 'overall' else s} | " + " | ".join(row + diff) + " |")
+    diff = lambda v, s: paired([by_seed[v][k]["rates"][s]["success"] - by_seed[variants[0]][k]["rates"][s]["success"]
+                                for k in pairs[v]])                     # noqa: E731
+    lines = main_table(cell, variants, shifts, {v: len(by_seed[v]) for v in variants}, pairs, diff)
     if len(variants) > 2:                        # the ablation table: every label against the first, paired by seed
         lines += ["", f"| minus {variants[0]}, paired by seed | seeds | " + " | ".join(shifts) + " |",
                   "|---" * (len(shifts) + 2) + "|"]
-        lines += [f"| {v} | {len(pairs[v])} | " + " | ".join(paired(v, s) for s in shifts) + " |" for v in variants[1:]]
-    standard = {v: [e for r in reports if r["run"] == v for e in r["episodes"] if e["shift"] == "standard"]
-                for v in variants}
-    if all(standard.values()):                   # the default run's bar: each task and the wrong targets, seeds pooled
-        rate = lambda k, n: f"{100 * k / n:.0f}% ({k}/{n})" if n else "-"  # noqa: E731
-        lines += ["", "| standard, seeds pooled | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
-        for t in sim.TASKS:
-            hits = [[e["success"] for e in standard[v] if tuple(e["task"]) == t] for v in variants]
-            if any(hits):
-                lines.append(f"| {' -> '.join(t)} | " + " | ".join(rate(sum(h), len(h)) for h in hits) + " |")
-        wrong = [rate(sum(e["outcome"] in ("wrong_object", "wrong_plate") for e in standard[v]), len(standard[v]))
-                 for v in variants]
-        lines.append("| wrong object or plate | " + " | ".join(wrong) + " |")
+        lines += [f"| {v} | {len(pairs[v])} | " + " | ".join(diff(v, s) for s in shifts) + " |" for v in variants[1:]]
+    lines += task_table(reports, variants)
     if chart:
-        import cv2
-        bar, gap, h = 20, 24, 200
-        colours = [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170), (40, 40, 200), (120, 120, 120),
-                   (30, 180, 200), (140, 90, 20), (160, 160, 0), (40, 70, 140), (190, 100, 220), (0, 0, 0)]  # BGR
-        img = np.full((h + 70, 40 + len(shifts) * (len(variants) * bar + gap), 3), 255, np.uint8)
-        for i, s in enumerate(shifts):
-            x0 = 40 + i * (len(variants) * bar + gap)
-            for j, v in enumerate(variants):
-                top = int(h + 10 - h * cell[v, s][0])
-                c = colours[j % len(colours)]
-                cv2.rectangle(img, (x0 + j * bar, top), (x0 + (j + 1) * bar - 2, h + 10), c, -1)
-            cv2.putText(img, s, (x0, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
-        x = 40
-        for j, v in enumerate(variants):                                 # legend, one label after the other
-            cv2.putText(img, v, (x, h + 55), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours[j % len(colours)], 1)
-            x += cv2.getTextSize(v, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 30
-        for y in (0, 0.5, 1):
-            cv2.putText(img, f"{int(100 * y)}", (4, int(h + 14 - h * y)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
-        os.makedirs(os.path.dirname(chart) or ".", exist_ok=True)
-        if not cv2.imwrite(chart, img):
-            raise RuntimeError(f"OpenCV could not write the chart {chart}")
+        draw_chart(chart, cell, variants, shifts)
     return "\n".join(lines)
 
 
-def chunk_latency(policies, obs, repeats=30):
-    """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm, for each policy;
-    the policies take turns, so that load from other processes hits them alike."""
-    device = next(policies[0].parameters()).device
-    batch, sync = obs_to_batch([obs], device), (torch.cuda.synchronize if device.type == "cuda" else lambda: None)
-    times = [[] for _ in policies]
-    for i in range(3 + repeats):                                         # 3 warm-up rounds
-        for p, t in zip(policies, times):
-            sync()
-            t0 = time.perf_counter()
-            p.sample_actions(batch)
-            sync()
-            if i >= 3:
-                t.append(time.perf_counter() - t0)
-    return [float(np.median(t)) for t in times]
+def paired(d):
+    """Paired differences (fractions) -> "mean +- standard error" in points ("-" for none)."""
+    d = 100 * np.array(d)
+    if not len(d):
+        return "-"
+    mean = round(d.mean(), 1) + 0.0                                      # + 0.0: -0.0 prints as +0.0
+    return f"{mean:+.1f}" + (f" +- {d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else "")
 
 
-def prefix_tokens(cfg):
-    image = cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2
-    return image + cfg.max_text_len + (cfg.n_state_tokens + cfg.n_pred_tokens) * cfg.has_world_tokens
+def main_table(cell, variants, shifts, seeds, pairs, diff):
+    """Markdown lines: per condition each label's mean success (Wilson interval, episodes), and the last label
+    minus the first, paired by seed."""
+    n = len(pairs[variants[-1]]) if len(variants) > 1 else 0
+    plural = lambda k: "s" * (k > 1)                                     # noqa: E731
+    head = "| condition | " + " | ".join(f"{v} ({seeds[v]} seed{plural(seeds[v])})" for v in variants)
+    last = f" | {variants[-1]} - {variants[0]} (paired, {n} seed{plural(n)}) |" if n else " |"
+    lines = [head + last, "|---" * (len(variants) + 1 + bool(n)) + "|"]
+    for s in shifts:
+        row = [f"{100 * cell[v, s][0]:.1f} ({100 * cell[v, s][1]:.0f}-{100 * cell[v, s][2]:.0f}, n={cell[v, s][3]})"
+               for v in variants]
+        lines.append(f"| {'**Overall**' if s == 'overall' else s} | " + " | ".join(row + ([diff(variants[-1], s)]
+                                                                                      if n else [])) + " |")
+    return lines
 
 
-def latency(policy, pi05_ckpt):
-    if os.path.exists(pi05_ckpt):
-        base, name = model.Policy.from_checkpoint(model.load_checkpoint(pi05_ckpt)).deploy(), f"pi05 ({pi05_ckpt})"
-    else:
-        base = model.Policy(model.ModelConfig(**{**policy.cfg.__dict__, "variant": "pi05"})).deploy()
-        name = "pi05 (same size, untrained)"
-    obs, _ = sim.PickPlaceEnv().reset(seed=EVAL_SEED)
-    rows = [(name, base), (f"{policy.cfg.variant} (deployed)", policy)]
-    for n in (256, 1024):  # dense prefixes standing in for GaussianDream's 1024 tokens; untrained, timing only
-        g = math.isqrt(n)
-        cfg = model.ModelConfig(**{**policy.cfg.__dict__, "n_state_tokens": n,
-                                   "field_size": max(g, policy.cfg.field_size)})
-        rows.append((f"dense prefix, {n} + {cfg.n_pred_tokens} world tokens (untrained)", model.Policy(cfg).deploy()))
-    device = next(policy.parameters()).device
-    t = chunk_latency([p.to(device) for _, p in rows], obs)
-    print("| policy | prefix tokens | ms / action chunk | ratio |\n|---|---|---|---|")
-    for (n, p), ti in zip(rows, t):
-        print(f"| {n} | {prefix_tokens(p.cfg)} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
+def task_table(reports, variants):
+    """Markdown lines: standard success per task and the wrong-object-or-plate rate of each label, seeds pooled
+    (the grounding bar); none when a label has no standard episodes."""
+    standard = {v: [e for r in reports if r["run"] == v for e in r["episodes"] if e["shift"] == "standard"]
+                for v in variants}
+    if not all(standard.values()):
+        return []
+    rate = lambda k, n: f"{100 * k / n:.0f}% ({k}/{n})" if n else "-"  # noqa: E731
+    lines = ["", "| standard, seeds pooled | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
+    for t in sim.TASKS:
+        hits = [[e["success"] for e in standard[v] if tuple(e["task"]) == t] for v in variants]
+        if any(hits):
+            lines.append(f"| {' -> '.join(t)} | " + " | ".join(rate(sum(h), len(h)) for h in hits) + " |")
+    wrong = [rate(sum(e["outcome"] in ("wrong_object", "wrong_plate") for e in standard[v]), len(standard[v]))
+             for v in variants]
+    return lines + ["| wrong object or plate | " + " | ".join(wrong) + " |"]
 
 
-def report_meta(ckpt, path):
-    """What a report records of the checkpoint it evaluated; compare() groups reports by "run", the variant plus
-    what the run changed of the default recipe (train.run_label)."""
-    tc = ckpt["train_config"]
-    return {"variant": ckpt["model_config"]["variant"], "run": ckpt["run"], "ckpt": path, "train_seed": tc["seed"],
-            "train_steps": ckpt["step"], "base_sha256": None if tc["from_scratch"] else tc["base_sha256"]}
+def draw_chart(path, cell, variants, shifts):
+    """A bar chart PNG (OpenCV) of each label's mean success per condition, with its 95% Wilson interval."""
+    import cv2
+    bar, gap, h = 20, 24, 200
+    colours = [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170), (40, 40, 200), (120, 120, 120),
+               (30, 180, 200), (140, 90, 20), (160, 160, 0), (40, 70, 140), (190, 100, 220), (0, 0, 0)]  # BGR
+    img = np.full((h + 70, 40 + len(shifts) * (len(variants) * bar + gap), 3), 255, np.uint8)
+    y = lambda p: int(h + 10 - h * p)                                    # noqa: E731  success -> pixel row
+    for i, s in enumerate(shifts):
+        x0 = 40 + i * (len(variants) * bar + gap)
+        for j, v in enumerate(variants):
+            mean, lo, hi = cell[v, s][:3]
+            x = x0 + j * bar
+            cv2.rectangle(img, (x, y(mean)), (x + bar - 2, h + 10), colours[j % len(colours)], -1)
+            mid = x + bar // 2 - 1                                       # the Wilson interval, whiskers
+            cv2.line(img, (mid, y(lo)), (mid, y(hi)), (0, 0, 0), 1)
+            for p in (lo, hi):
+                cv2.line(img, (mid - 3, y(p)), (mid + 3, y(p)), (0, 0, 0), 1)
+        cv2.putText(img, s, (x0, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
+    x = 40
+    for j, v in enumerate(variants):                                     # legend, one label after the other
+        cv2.putText(img, v, (x, h + 55), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours[j % len(colours)], 1)
+        x += cv2.getTextSize(v, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 30
+    for p in (0, 0.5, 1):
+        cv2.putText(img, f"{int(100 * p)}", (4, y(p) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    if not cv2.imwrite(path, img):
+        raise RuntimeError(f"OpenCV could not write the chart {path}")
 
 
 def world_figure(policy, path, seed=VAL_SEED, t=20):
@@ -437,17 +406,15 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, data_dir="data/wor
 
 def feature_change(policy, shifts=("camera", "light", "background"), episodes=20, seed=VAL_SEED, tasks=1):
     """How far a shift moves the policy, on the first frame of the same validation seeds (same layout and state),
-    levels 1-5 in turn. Stem and backbone change: |f(shifted) - f(standard)| / |f(standard)| of the stem's output
-    and of the backbone's output (image and word tokens). Path change: how far the first action chunk's gripper
-    path (its actions' xyz, clipped as sim.step clips them, summed; same flow noise) moves, in cm; camera, light
-    and background leave the right path where it is. World-token path: the same with the standard prefix but the
-    world tokens' own K/V from the shifted frame (their direct path to the expert; 0 for pi05). Returns
-    {shift: {measure: value}}, and under "flow noise" the path's change under a second noise draw alone, for scale."""
+    levels 1-5 in turn: |f(shifted) - f(standard)| / |f(standard)| of the stem's output and of the backbone's
+    output (image and word tokens), and how far the first action chunk's gripper path (its actions' xyz, clipped
+    as sim.step clips them, summed; same flow noise) moves, in cm; camera, light and background leave the right
+    path where it is. Returns {shift: {measure: value}}, and under "flow noise" the path's change under a second
+    noise draw alone, for scale."""
     env, policy = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval()
     device = next(policy.parameters()).device
     gen = torch.Generator().manual_seed(seed)
     noise = torch.randn(2, episodes, policy.cfg.chunk, policy.cfg.action_dim, generator=gen)  # (2, E, H_a, A)
-    n_world = policy.cfg.n_state_tokens + policy.cfg.n_pred_tokens if policy.world is not None else 0
 
     def encode(shift):
         obs = [env.reset(seed=seed + i, options={"shift": shift, "level": LEVELS[i % len(LEVELS)]})[0]
@@ -461,69 +428,67 @@ def feature_change(policy, shifts=("camera", "light", "background"), episodes=20
         return actions[:, :, :3].clamp(-sim.MAX_DELTA, sim.MAX_DELTA).sum(1)
 
     batch0, p0 = encode("standard")
-    base, split = path(batch0, p0), p0.mask.shape[1] - n_world  # the world tokens are the prefix's last keys
+    base = path(batch0, p0)
     rel = lambda a, b: float(((a - b).norm(dim=1) / b.norm(dim=1)).mean())  # noqa: E731
     cm = lambda x: float((x - base).norm(dim=1).mean() * 100)  # noqa: E731
     change = {}
     for shift in shifts:
         batch, p = encode(shift)
-        world_kv = [tuple(torch.cat([x0[:, :, :split], x[:, :, split:]], 2) for x0, x in zip(kv0, kv))
-                    for kv0, kv in zip(p0.kv, p.kv)]  # per layer (k, v), (E, h, Lp, hd)
         change[shift] = {"stem change": rel(p.img_feat.flatten(1), p0.img_feat.flatten(1)),
                          "backbone change": rel(p.h_vl.flatten(1), p0.h_vl.flatten(1)),
-                         "path change (cm)": cm(path(batch, p)),
-                         "world-token path (cm)": cm(path(batch0, p0._replace(kv=world_kv)))}
+                         "path change (cm)": cm(path(batch, p))}
     change["flow noise"] = {"path change (cm)": cm(path(batch0, p0, draw=1))}
     return change
 
 
-def instruction_swap(policy, tasks, episodes=20, seed=VAL_SEED):
-    """The swap test of grounding, on the first frame of validation seeds: the first action chunk under each
-    task's instruction, same layout and flow noise. Per instruction: the share of chunks whose gripper path
-    (summed xy displacement) points more toward the named object than toward the other one (by angle), how
-    far the path moves when the instruction names the other object instead (same plate, cm), and how far a
-    second noise draw moves it (cm). A policy that ignores the words: 0 cm by the words, about half pointing."""
-    names, policy, device = sim.TASKS[:tasks], policy.eval(), next(policy.parameters()).device
-    env = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks)
-    heads, words, noise = (np.zeros((episodes, len(names))) for _ in range(3))
-    cos = lambda a, b: a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-9)  # noqa: E731
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        given = [{**obs, "instruction": sim.TRAIN_TEMPLATE.format(obj=o, plate=p)} for o, p in names]
-        gen = torch.Generator().manual_seed(seed + i)
-        eps = torch.randn(2, policy.cfg.chunk, policy.cfg.action_dim, generator=gen)
-        with torch.no_grad():
-            path = policy.sample_actions(obs_to_batch(given + given, device),
-                                         eps.repeat_interleave(len(names), 0).to(device))[:, :, :2].sum(1).cpu().numpy()
-        path, again = path[:len(names)], path[len(names):]             # (T, 2) each, metres
-        to = {o: env.data.xpos[env.body[o], :2] - obs["state"][:2] for o in sim.OBJECTS}
-        for t, (obj, plate) in enumerate(names):
-            other = next(o for o in sim.OBJECTS if o != obj)
-            heads[i, t] = cos(path[t], to[obj]) > cos(path[t], to[other])
-            words[i, t] = np.linalg.norm(path[t] - path[names.index((other, plate))]) * 100
-            noise[i, t] = np.linalg.norm(path[t] - again[t]) * 100
-    return [{"instruction names": " -> ".join(n), "points to the named object %": 100 * heads[:, t].mean(),
-             "moved by naming the other object (cm)": words[:, t].mean(),
-             "moved by the noise (cm)": noise[:, t].mean()} for t, n in enumerate(names)]
+def chunk_latency(policies, obs, repeats=30):
+    """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm, for each policy;
+    the policies take turns, so that load from other processes hits them alike."""
+    device = next(policies[0].parameters()).device
+    batch, sync = obs_to_batch([obs], device), (torch.cuda.synchronize if device.type == "cuda" else lambda: None)
+    times = [[] for _ in policies]
+    for i in range(3 + repeats):                                         # 3 warm-up rounds
+        for p, t in zip(policies, times):
+            sync()
+            t0 = time.perf_counter()
+            p.sample_actions(batch)
+            sync()
+            if i >= 3:
+                t.append(time.perf_counter() - t0)
+    return [float(np.median(t)) for t in times]
 
 
-def readout_error(policy, tasks, episodes=20, seed=VAL_SEED):
-    """How well the target read-out (ModelConfig.target_readout) generalises: its xy error (cm) for the named
-    object and plate on the first frames of training layouts (demo seeds 0.., jittered camera as collected) and
-    of validation layouts. A large gap: the words-to-pixels binding was memorised, not learned."""
-    policy, rows, device = policy.eval(), [], next(policy.parameters()).device
-    for name, env, first in (("training (demo seeds)", sim.PickPlaceEnv(camera_jitter=True, tasks=tasks), 0),
-                             ("validation", sim.PickPlaceEnv(tasks=tasks), seed)):
-        err = []
-        for i in range(episodes):
-            obs, _ = env.reset(seed=first + i)
-            with torch.no_grad():
-                pred = policy.encode(obs_to_batch([obs], device)).target[0].cpu().numpy()  # (2, 3)
-            true = env.data.xpos[[env.body[n] for n in env.task]]
-            err.append(np.linalg.norm(pred[:, :2] - true[:, :2], axis=1) * 100)  # (object, plate)
-        rows.append({"layouts": name, "object xy error (cm)": float(np.mean(err, 0)[0]),
-                     "plate xy error (cm)": float(np.mean(err, 0)[1])})
-    return rows
+def prefix_tokens(cfg):
+    image = cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2
+    return image + cfg.max_text_len + (cfg.n_state_tokens + cfg.n_pred_tokens) * cfg.has_world_tokens
+
+
+def latency(policy, pi05_ckpt):
+    if os.path.exists(pi05_ckpt):
+        base, name = model.Policy.from_checkpoint(model.load_checkpoint(pi05_ckpt)).deploy(), f"pi05 ({pi05_ckpt})"
+    else:
+        base = model.Policy(model.ModelConfig(**{**policy.cfg.__dict__, "variant": "pi05"})).deploy()
+        name = "pi05 (same size, untrained)"
+    obs, _ = sim.PickPlaceEnv().reset(seed=EVAL_SEED)
+    rows = [(name, base), (f"{policy.cfg.variant} (deployed)", policy)]
+    for n in (256, 1024):  # dense prefixes standing in for GaussianDream's 1024 tokens; untrained, timing only
+        g = math.isqrt(n)
+        cfg = model.ModelConfig(**{**policy.cfg.__dict__, "n_state_tokens": n,
+                                   "field_size": max(g, policy.cfg.field_size)})
+        rows.append((f"dense prefix, {n} + {cfg.n_pred_tokens} world tokens (untrained)", model.Policy(cfg).deploy()))
+    device = next(policy.parameters()).device
+    t = chunk_latency([p.to(device) for _, p in rows], obs)
+    print("| policy | prefix tokens | ms / action chunk | ratio |\n|---|---|---|---|")
+    for (n, p), ti in zip(rows, t):
+        print(f"| {n} | {prefix_tokens(p.cfg)} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
+
+
+def report_meta(ckpt, path):
+    """What a report records of the checkpoint it evaluated; compare() groups reports by "run", the variant plus
+    what the run changed of the default recipe (train.run_label)."""
+    tc = ckpt["train_config"]
+    return {"variant": ckpt["model_config"]["variant"], "run": ckpt["run"], "ckpt": path, "train_seed": tc["seed"],
+            "train_steps": ckpt["step"], "base_sha256": None if tc["from_scratch"] else tc["base_sha256"]}
 
 
 def markdown(rows):
@@ -555,45 +520,33 @@ def after_training(ckpt_path, episodes):
         print("figure:", world_figure(policy, os.path.join(os.path.dirname(ckpt_path), "world.png")))
 
 
-def main(argv=None):
+def parse_args(argv=None):
+    """The command line, checked: a bad value exits 2 with one line naming it and the valid choices."""
     p = argparse.ArgumentParser(description="Evaluate a trained policy in closed loop.")
     p.add_argument("--shift", default="standard", help=f"one of {', '.join(sim.SHIFTS)}, or all")
-    p.add_argument("--ckpt", default="runs/full/ckpt.pt", help="checkpoint written by train.py")
+    p.add_argument("--ckpt", default=DEFAULT_CKPT, help="checkpoint or policy file written by train.py")
     p.add_argument("--expert", action="store_true", help="evaluate the scripted expert instead of a checkpoint")
-    p.add_argument("--tasks", type=int, default=len(sim.TASKS), help=f"the expert's scene: tasks 1..{len(sim.TASKS)} (a "
-                   "checkpoint is evaluated on the tasks it was trained on)")
+    p.add_argument("--tasks", type=int, default=len(sim.TASKS), help=f"the expert's scene: tasks 1..{len(sim.TASKS)} "
+                   "(a checkpoint is evaluated on the tasks it was trained on)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per condition, spread over the levels")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help=f"first episode seed (validation: {VAL_SEED})")
     p.add_argument("--level", type=int, default=None, help="one shift level 1-5 (default: 1-5 pooled)")
     p.add_argument("--exec-steps", type=int, default=EXEC_STEPS, help="actions executed per predicted chunk")
     p.add_argument("--batch", type=int, default=50, help="episodes stepped together (1: one at a time)")
     p.add_argument("--videos", type=int, default=3, help="MP4s of the first episodes of each condition")
-    p.add_argument("--out", default="", help="report folder (default: <ckpt folder>/eval_<shift>)")
+    p.add_argument("--out", default="", help="output folder (default: runs/<ckpt folder name>/eval_<shift>, or "
+                   "/world with --visualize)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--visualize", action="store_true", help="the decoded-world figure and its errors on held-out "
                    "frames (world_metrics), then stop")
     p.add_argument("--probe", action="store_true", help="how far camera, light and background move the stem's and "
                    "the backbone's features and the first action chunk (feature_change), then stop")
-    p.add_argument("--nominal-camera", action="store_true", help="tell the policy the unshifted agentview "
-                   "calibration (a probe of the world tokens' input)")
     p.add_argument("--latency", action="store_true", help="time one action chunk against pi05 and stop")
     p.add_argument("--pi05-ckpt", default="results/main/pi05_s0/policy.pt", help="baseline policy for --latency")
     p.add_argument("--compare", nargs="+", metavar="REPORT", help="print the main table from report.json files "
                    "(baseline variant first), write --chart if given, then stop")
     p.add_argument("--chart", default="", help="bar chart PNG written by --compare")
     args = p.parse_args(argv)
-    if args.compare:
-        missing = [r for r in args.compare if not os.path.exists(r)]
-        if missing:
-            print(f"error: no report at {', '.join(missing)}; write one with: python evaluate.py --shift all",
-                  file=sys.stderr)
-            return 2
-        try:
-            print(compare(args.compare, args.chart))
-        except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        return 0
     if args.shift != "all" and args.shift not in sim.SHIFTS:
         p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
     for name, value, lo, hi in (("level", args.level, 1, 5), ("episodes", args.episodes, 1, None),
@@ -601,54 +554,59 @@ def main(argv=None):
                                 ("videos", args.videos, 0, None), ("tasks", args.tasks, 1, len(sim.TASKS))):
         if value is not None and (value < lo or (hi is not None and value > hi)):
             p.error(f"--{name} must be {f'in {lo}..{hi}' if hi else f'>= {lo}'}, got {value}")
-    torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
-    levels = LEVELS if args.level is None else (args.level,)
-    shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
-    tag = f"eval_{args.shift}" + (f"_l{args.level}" if args.level else "")
     if args.expert and (args.visualize or args.latency):
         p.error("--expert evaluates the scripted expert; --visualize and --latency need a checkpoint")
     if args.tasks != len(sim.TASKS) and not args.expert:
         p.error("--tasks sets the expert's scene; a checkpoint is evaluated on the tasks it was trained on")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    if args.compare:
+        missing = [r for r in args.compare if not os.path.exists(r)]
+        try:
+            if missing:
+                raise ValueError(f"no report at {', '.join(missing)}; write one with: python evaluate.py --shift all")
+            print(compare(args.compare, args.chart))
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0
+    torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
+    levels = LEVELS if args.level is None else (args.level,)
+    shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
+    tag = "world" if args.visualize else f"eval_{args.shift}" + (f"_l{args.level}" if args.level else "")
     if args.expert:
-        out = args.out or os.path.join("runs", "expert", tag)
-        report = evaluate(None, shifts, args.episodes, args.seed, levels, 1, out, args.videos, args.batch,
-                          meta={"variant": "expert", "run": "expert"}, tasks=args.tasks)
+        report = evaluate(None, shifts, args.episodes, args.seed, levels, 1, args.out or os.path.join("runs", "expert",
+                          tag), args.videos, args.batch, meta={"variant": "expert", "run": "expert"}, tasks=args.tasks)
         print_table(report)
         return 0
+    out = args.out or os.path.join("runs", os.path.basename(os.path.dirname(os.path.abspath(args.ckpt))), tag)
     try:
         ckpt = model.load_checkpoint(args.ckpt)
         policy = model.Policy.from_checkpoint(ckpt)
         if args.exec_steps > policy.cfg.chunk:
             raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk length), got {args.exec_steps}")
         if args.visualize:
-            print("figure:", world_figure(policy, os.path.join(os.path.dirname(args.ckpt), "world.png")))
+            print("figure:", world_figure(policy, os.path.join(out, "world.png")))
             print(markdown(world_metrics(policy)))
             return 0
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    tasks = ckpt["train_config"]["tasks"]
-    if args.probe and policy.target_head is not None:                    # the read-out is dropped when deployed
-        print(markdown(readout_error(policy.to(args.device), tasks)))
-    policy = policy.deploy().to(args.device)
+    tasks, policy = ckpt["train_config"]["tasks"], policy.deploy().to(args.device)
     if args.probe:
         print(markdown([{"shift": k, **v} for k, v in feature_change(policy, tasks=tasks).items()]))
-        if tasks > 1:
-            print(markdown(instruction_swap(policy, tasks)))
-        return 0
-    if args.latency:
+    elif args.latency:
         latency(policy, args.pi05_ckpt)
-        return 0
-    out = args.out or os.path.join(os.path.dirname(args.ckpt), tag)
-    meta = report_meta(ckpt, args.ckpt)
-    if args.nominal_camera:                                              # its own column in --compare
-        meta["run"] += " (nominal camera)"
-    t0 = time.perf_counter()
-    report = evaluate(policy, shifts, args.episodes, args.seed, levels, args.exec_steps, out, args.videos,
-                      args.batch, meta=meta, nominal_camera=args.nominal_camera, tasks=tasks)
-    print_table(report)
-    print(f"report: {os.path.join(out, 'report.json')} ({len(report['episodes'])} episodes in "
-          f"{time.perf_counter() - t0:.0f} s, {args.batch} at a time)")
+    else:
+        t0 = time.perf_counter()
+        report = evaluate(policy, shifts, args.episodes, args.seed, levels, args.exec_steps, out, args.videos,
+                          args.batch, meta=report_meta(ckpt, args.ckpt), tasks=tasks)
+        print_table(report)
+        print(f"report: {os.path.join(out, 'report.json')} ({len(report['episodes'])} episodes in "
+              f"{time.perf_counter() - t0:.0f} s, {args.batch} at a time)")
     return 0
 
 

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from torch.profiler import record_function
 
 import splat
 
@@ -86,11 +85,10 @@ def masked_mean(x, mask):
 def render(gauss, tgt):
     """Render M images of Gaussians gauss[k] (M,N,...) with the target cameras tgt["K"] (M,3,3) at the target's
     size and tgt["viewmat"] (M,4,4) (eq:current_render, eq:future_render): rgb, depth, alpha (M,C,S,S)."""
-    with record_function("rasterizer"):
-        size = tgt["rgb"].shape[-1]
-        colors = splat.sh_to_color(gauss["sh"], gauss["means"], splat.camera_centers(tgt["viewmat"]))  # (M, N, 3)
-        images = splat.rasterize(gauss["means"], gauss["quats"], gauss["scales"], gauss["opacities"], colors,
-                                 tgt["viewmat"], tgt["K"], size, size)
+    size = tgt["rgb"].shape[-1]
+    colors = splat.sh_to_color(gauss["sh"], gauss["means"], splat.camera_centers(tgt["viewmat"]))  # (M, N, 3)
+    images = splat.rasterize(gauss["means"], gauss["quats"], gauss["scales"], gauss["opacities"], colors,
+                             tgt["viewmat"], tgt["K"], size, size)
     for name, img in zip(("rgb", "depth", "alpha"), images):
         if not torch.isfinite(img).all():
             raise FloatingPointError(f"the renderer produced a non-finite {name} image")
@@ -138,12 +136,16 @@ def future_loss(future, tgt, w):
         terms["rgb"] = photometric(rgb, seen["rgb"], w)
         terms["depth"] = masked_mean((depth - seen["depth"]).abs(), seen["valid"])
         loss = w.rgb * terms["rgb"] + w.depth * terms["depth"]
-    if future["motion"] is not None:                                     # residual futures: coupled, full
+    # Residual futures only (coupled, full): `uncoupled` regenerates its Gaussians per horizon, so no primitive
+    # persists from t to t+h and no motion exists to compare with the flow; its future has RGB and depth alone.
+    if future["motion"] is not None:
         motion = future["motion"][:, slot]                               # (R, Hr, N, 3) m * delta_mu
         moving = tgt["flow_valid"] & ok[..., None]                       # (R, Hr, N)
         terms["flow"] = masked_mean(motion_error(motion, tgt["flow"]), moving)  # L_flow
         loss = loss + w.flow * terms["flow"]
         if future["gate"] is not None:                                   # static consistency needs the gate m
+            # The flow here is exact, zero on static pixels, so L_flow already asks them for no motion: L_stat
+            # re-weights those pixels (the paper adds it for noisy estimated flow) rather than adding information.
             terms["stat"] = masked_mean(motion_error(motion, 0), moving & tgt["static"])  # L_stat
             loss = loss + w.stat * terms["stat"]
     return loss, terms, images

@@ -19,7 +19,6 @@ from typing import NamedTuple
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from torch.profiler import record_function  # labels for train.py --profile; no cost when not profiling
 
 VARIANTS = ("pi05", "tokens", "current", "uncoupled", "coupled", "full")
 PAD, UNK = "<pad>", "<unk>"
@@ -50,10 +49,6 @@ class ModelConfig:
     horizons: tuple = (2, 4, 6, 8)  # prediction horizons in control steps, len == n_pred_tokens
     field_size: int = 16            # Gaussians per view side, pixel-aligned with the image
     field_dim: int = 64             # channels C of the Gaussian feature field F^G
-    detach_image_features: bool = True  # sg[f^img] too: the head's colours do not train the policy's stem
-    fine_image_features: bool = True  # f^img is the stem's map at the field's resolution, not its token grid
-    camera_frame_rays: bool = False  # state tokens' rays in the agentview's own frame: blind to its pose
-    world_reads_sg: bool = False    # a probe, not the paper: world tokens read the image/word K/V through sg
     target_readout: bool = False    # the words predict where the named object and plate are (a grounding loss)
     depth_min: float = 0.05         # metres, lower end of the bounded depth activation
     depth_max: float = 2.0          # metres, upper end of the bounded depth activation
@@ -75,10 +70,8 @@ class ModelConfig:
                          (up * grid == self.field_size and up & (up - 1) == 0,
                           "field_size must be sqrt(n_state_tokens) times a power of 2"),
                          (self.image_size % 2 ** self.stem_layers == 0, "image_size must divide by 2**stem_layers"),
-                         (not self.fine_image_features or any(self.image_size == self.field_size * 2 ** k
-                                                              for k in range(1, self.stem_layers + 1)),
-                          "fine_image_features needs image_size = field_size * 2**k, k in 1..stem_layers "
-                          "(or --no-fine-image-features)"),
+                         (any(self.image_size == self.field_size * 2 ** k for k in range(1, self.stem_layers + 1)),
+                          "image_size must be field_size * 2**k, k in 1..stem_layers (f^img is a stem map)"),
                          (self.vocab[:2] == (PAD, UNK), "vocab must start with (pad, unk)"),
                          (self.n_layers >= 2 or not self.target_readout,
                           "target_readout needs n_layers >= 2 (it reads the words after they saw the image)")):
@@ -193,30 +186,16 @@ class Block(nn.Module):
                                  nn.Linear(cfg.mlp_ratio * width, width))
         self.mod = nn.Linear(width, 6 * width) if adaptive else None
 
-    def forward(self, x, mask, cond=None, prefix_kv=None, out=None, sg_tail=0):
-        """x (B, L, width) -> (B, L, width) and this layer's (k, v). out = (rows, n): compute the output only for
-        the last n tokens of the samples rows, (len(rows), n, width); the keys and values stay whole. sg_tail:
-        the last sg_tail tokens attend to the others through a stop-gradient (the same values forward)."""
+    def forward(self, x, mask, cond=None, prefix_kv=None):
+        """x (B, L, width) -> (B, L, width) and this layer's (k, v); prefix_kv: the backbone's (k, v) of the same
+        layer, which the expert's queries attend to beside its own."""
         s1, b1, g1, s2, b2, g2 = (0, 0, 1, 0, 0, 1) if self.mod is None else self.mod(cond)[:, None].chunk(6, -1)
         qkv = self.qkv(self.norm1(x) * (1 + s1) + b1).unflatten(-1, (3, self.n_heads, -1))  # (B, L, 3, h, hd)
         q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (B, h, L, hd)
         kv = (k, v)
-        if out is not None:
-            rows, n = out
-            q, x = q[rows][:, :, q.shape[2] - n:], x[rows][:, x.shape[1] - n:]  # (B', h, n, hd), (B', n, width)
-            k, v, mask = k[rows], v[rows], mask[rows]
-            if q.shape[0] == 0 or q.shape[2] == 0:  # no output wanted (pi05): some attention kernels reject size 0
-                return x, kv
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)  # (B, h, Lp + L, hd)
-        m = mask[:, None, None, :]
-        if sg_tail:  # the last sg_tail queries (world tokens) read the other tokens' keys and values through sg
-            cut, n_other = q.shape[2] - sg_tail, k.shape[2] - sg_tail
-            ks, vs = (torch.cat([t[:, :, :n_other].detach(), t[:, :, n_other:]], 2) for t in (k, v))
-            a = F.scaled_dot_product_attention(q[:, :, cut:], ks, vs, attn_mask=m)  # (B, h, sg_tail, hd)
-            a = a if cut == 0 else torch.cat([F.scaled_dot_product_attention(q[:, :, :cut], k, v, attn_mask=m), a], 2)
-        else:
-            a = F.scaled_dot_product_attention(q, k, v, attn_mask=m)  # (B, h, L, hd)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (B, h, L, hd)
         x = x + g1 * self.proj(a.transpose(1, 2).flatten(2))
         x = x + g2 * self.mlp(self.norm2(x) * (1 + s2) + b2)
         return x, kv
@@ -233,8 +212,8 @@ class Backbone(nn.Module):
         convs = [m for i in range(cfg.stem_layers) for m in (nn.Conv2d(5 if i == 0 else c, c, 3, 2, 1), nn.GELU())]
         self.stem = nn.Sequential(*convs, nn.Conv2d(c, d, 1))  # shared by all views; input RGB + (x, y) planes
         # f^img for H_app: the map after the convs that bring the image to the field's resolution, one cell per
-        # Gaussian (the tokens are 16 px wide, a cube 4-5 px); the token features without fine_image_features
-        self.fine_end = 2 * int(math.log2(cfg.image_size // cfg.field_size)) if cfg.fine_image_features else 0
+        # Gaussian (the tokens are 16 px wide, a cube 4-5 px)
+        self.fine_end = 2 * int(math.log2(cfg.image_size // cfg.field_size))
         ramp = torch.linspace(-1, 1, cfg.image_size)
         self.register_buffer("coords", torch.stack(torch.meshgrid(ramp, ramp, indexing="xy")), False)  # (2, H, W)
         self.stem_norm = nn.RMSNorm(d)  # content and position enter on the same scale
@@ -244,15 +223,13 @@ class Backbone(nn.Module):
         self.text_pos = nn.Parameter(torch.randn(cfg.max_text_len, d) * cfg.init_std)
         self.layers = nn.ModuleList(Block(cfg, d, adaptive=False) for _ in range(cfg.n_layers))
         self.norm = nn.RMSNorm(d)
-        self.world_reads_sg = cfg.world_reads_sg
 
-    def forward(self, rgb, ids, text_mask, world=None, out_rows=None):
-        """Returns the final hidden states (B, Lp, d), the per-layer K/V, the key mask, f^img and the
-        mean state of the words entering the last layer (B, d), whose keys and values the expert reads there.
-        out_rows (training): the last layer computes its output for the world tokens of these samples only."""
+    def forward(self, rgb, ids, text_mask, world=None):
+        """Returns the final hidden states (B, Lp, d), the per-layer K/V, the key mask, f^img (B, V, c, f, f) and
+        the mean state of the words entering the last layer (B, d), whose keys and values the expert reads there."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
-        mid = self.stem[:self.fine_end](pix)  # (B*V, c, f, f); without fine_image_features pix (empty slice)
+        mid = self.stem[:self.fine_end](pix)  # (B*V, c, f, f) f^img
         feat = self.stem[self.fine_end:](mid).unflatten(0, (B, V))  # (B, V, d, g, g)
         img = self.stem_norm(feat.flatten(3).transpose(2, 3)) + self.img_pos + self.view_emb[:V, None]  # (B,V,g*g,d)
         x = [img.flatten(1, 2), self.text_emb(ids) + self.text_pos]  # (B, V*g*g, d), (B, L, d)
@@ -263,21 +240,19 @@ class Backbone(nn.Module):
             mask.append(torch.ones(B, world.shape[1], dtype=torch.bool, device=rgb.device))
         x, mask = torch.cat(x, 1), torch.cat(mask, 1)  # (B, Lp, d), (B, Lp)
         kv, real = [], text_mask[..., None].to(rgb.dtype)  # (B, L, 1)
-        sg = world.shape[1] if world is not None and self.world_reads_sg else 0
-        for i, block in enumerate(self.layers[:-1]):
-            x, kv_l = block(x, mask, sg_tail=sg)
+        for i, block in enumerate(self.layers):
+            if i == len(self.layers) - 1:
+                text = (x[:, words] * real).sum(1) / real.sum(1).clamp(min=1)  # (B, d) words entering the last layer
+            x, kv_l = block(x, mask)
             kv.append(kv_l)  # bidirectional over the prefix
-        text = (x[:, words] * real).sum(1) / real.sum(1).clamp(min=1)  # (B, d) the words entering the last layer
-        out = (out_rows, world.shape[1] if world is not None else 0) if out_rows is not None else None
-        x, kv_l = self.layers[-1](x, mask, out=out, sg_tail=sg)
-        f_img = mid.unflatten(0, (B, V)) if self.fine_end else feat  # (B, V, c, f, f) or (B, V, d, g, g)
-        return self.norm(x), kv + [kv_l], mask, f_img, text
+        return self.norm(x), kv, mask, mid.unflatten(0, (B, V)), text
 
 
 class WorldTokens(nn.Module):
     """Z^S and Z^P (eq:world_tokens). State tokens: one learned token per cell of a sqrt x sqrt grid over the agentview
-    image, plus a calibrated ray embedding (world-frame Pluecker ray through the cell centre, through an MLP; with
-    camera_frame_rays the ray in the agentview's own frame, which a moved camera does not change).
+    image, plus a calibrated ray embedding: the world-frame Pluecker ray through the cell centre, through an MLP (the
+    paper says "calibrated spatial and ray embeddings"; Pluecker coordinates are this code's choice). Only the
+    agentview's rays are embedded; the head decodes the wrist's field from the same grid (WorldHead.forward).
     Prediction tokens: one learned token per horizon slot plus a fixed sinusoidal embedding of that horizon."""
 
     def __init__(self, cfg):
@@ -291,8 +266,6 @@ class WorldTokens(nn.Module):
 
     def forward(self, K, viewmat):
         B, g = K.shape[0], math.isqrt(self.cfg.n_state_tokens)
-        if self.cfg.camera_frame_rays:  # identity pose: the rays depend on K alone, a moved camera looks the same
-            viewmat = torch.eye(4, device=K.device, dtype=K.dtype).expand_as(viewmat)
         origin, direction = camera_rays(K[:, :1], viewmat[:, :1], g, g, self.cfg.image_size)  # agentview
         direction = F.normalize(direction[:, 0].flatten(1, 2), dim=-1)  # (B, N_s, 3) unit, world frame
         origin = origin[:, 0, 0].expand_as(direction)  # (B, N_s, 3) camera centre
@@ -324,6 +297,8 @@ class ActionExpert(nn.Module):
         B = x_t.shape[0]
         cond = self.time_mlp(sinusoid(t, self.cfg.d_expert, self.cfg.min_period, self.cfg.max_period))  # (B, de)
         x = torch.cat([self.state_in(state)[:, None], self.action_in(x_t)], 1) + self.pos  # (B, 1 + H_a, de)
+        # The suffix attends bidirectionally, so the state token also reads the noisy actions (pi0 masks that: its
+        # state token sees the prefix and itself only); the velocity is read from the action tokens alone.
         mask = torch.cat([prefix_mask, torch.ones(B, x.shape[1], dtype=torch.bool, device=x.device)], 1)
         for block, kv_l in zip(self.layers, kv):
             x, _ = block(x, mask, cond, kv_l)
@@ -376,7 +351,7 @@ class WorldHead(nn.Module):
         ups = [m for _ in range(int(math.log2(cfg.field_size // math.isqrt(cfg.n_state_tokens))))
                for m in (nn.Upsample(scale_factor=2), nn.Conv2d(C, C, 3, padding=1), nn.GELU())]
         self.d_state = nn.Sequential(nn.Conv2d(d, C, 1), *ups)  # D_state: (d, grid, grid) -> (C, f, f)
-        self.img_proj = nn.Conv2d(cfg.stem_channels if cfg.fine_image_features else d, C, 1)  # f^img for H_app
+        self.img_proj = nn.Conv2d(cfg.stem_channels, C, 1)  # f^img for H_app
         self.current = GaussianDecoder(cfg)
         if cfg.has_future:
             self.horizon_emb = nn.Parameter(torch.randn(cfg.n_pred_tokens, d) * cfg.init_std)  # e_h
@@ -388,21 +363,26 @@ class WorldHead(nn.Module):
                 self.delta = nn.Sequential(nn.GELU(), nn.Linear(C, 3 + cfg.gating))
 
     def forward(self, h_state, h_pred, img_feat, K, viewmat):
+        """H^S (B, N_s, d), H^P (B, N_p, d), f^img (B, V, c, f, f), the cameras of t -> the Current World, a dict of
+        its Gaussians "means" (B, N, 3), "quats" (B, N, 4), "scales" (B, N, 3), "opacities" (B, N), "sh" (B, N, 4, 3)
+        and "depth" (B, V, f, f), N = V * f * f in (view, row, col) order; with a future, world["future"] holds the
+        same five keys per horizon slot, (B, N_p, N, ...), and "delta", "gate", "motion" (B, N_p, N, 3 / - / 3): the
+        residual delta_mu, the gate m and m * delta_mu (None where the variant has none)."""
         cfg, B, g = self.cfg, h_state.shape[0], math.isqrt(self.cfg.n_state_tokens)
-        V, Hn, f = cfg.n_views, cfg.n_pred_tokens, cfg.field_size
+        V, Hn = cfg.n_views, cfg.n_pred_tokens
+        # One token grid over the agentview (its rays, WorldTokens) decodes both views' fields: the wrist's field
+        # is told apart only by view_emb, not by a ray embedding of its own camera.
         grid = h_state.transpose(1, 2).unflatten(2, (g, g))  # (B, d, g, g), Grid(H^S)
         grid = grid[:, None] + self.view_emb[:, :, None, None]  # (B, V, d, g, g)
         field = self.d_state(grid.flatten(0, 1)).unflatten(0, (B, V))  # (B, V, C, f, f) F^G, eq:state_decode
-        # f^img is the from-scratch stem the policy itself uses (the paper's is a pretrained encoder): detached by
-        # default, else RGB reconstruction retrains the policy's only visual features (results/README.md)
-        img_feat = img_feat.detach() if cfg.detach_image_features else img_feat
-        img = self.img_proj(img_feat.flatten(0, 1))  # (B*V, C, g, g) or (B*V, C, f, f), projected before resampling
-        img = F.interpolate(img, size=(f, f), mode="bilinear", align_corners=False).unflatten(0, (B, V))  # (B,V,C,f,f)
+        # sg[f^img]: f^img is the from-scratch stem the policy itself uses (the paper's is a pretrained encoder);
+        # RGB reconstruction must not retrain the policy's only visual features
+        img = self.img_proj(img_feat.detach().flatten(0, 1)).unflatten(0, (B, V))  # (B, V, C, f, f)
         world = self.current(field, img, K, viewmat)
         if not cfg.has_future:
             return world
         cond = self.pred_proj(h_pred + self.horizon_emb)  # (B, Hn, C) from H^P_h and e_h
-        if cfg.variant == "uncoupled":
+        if cfg.variant == "uncoupled":  # new Gaussians per horizon: no shared primitive has a motion to supervise
             field_h = field[:, None] + cond[:, :, None, :, None, None]  # (B, Hn, V, C, f, f)
             rep = lambda x: x[:, None].expand(B, Hn, *x.shape[1:]).flatten(0, 1)  # (B*Hn, ...)
             fut = self.future(field_h.flatten(0, 1), rep(img), rep(K), rep(viewmat))
@@ -425,10 +405,10 @@ class WorldHead(nn.Module):
 class Prefix(NamedTuple):
     kv: list  # per layer (k, v), each (B, h, Lp, hd)
     mask: torch.Tensor  # (B, Lp) key padding mask, True = attend
-    h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL; None when encoded with out_rows
-    h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05; with out_rows (len(out_rows), N_s, d)
-    h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05; with out_rows (len(out_rows), N_p, d)
-    img_feat: torch.Tensor  # (B, V, c, f, f) stem features, f^img; (B, V, d, g, g) without fine_image_features
+    h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL
+    h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05
+    h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05
+    img_feat: torch.Tensor  # (B, V, c, f, f) stem features, f^img
     state: torch.Tensor  # (B, S) normalised robot state
     target: torch.Tensor  # (B, 2, 3) the read-out object and plate positions, metres; None without target_readout
 
@@ -477,15 +457,11 @@ class Policy(nn.Module):
                 raise ValueError(f"{name} must be positive, got {x.tolist()}")
             getattr(self, name).copy_(x)
 
-    def encode(self, obs, out_rows=None):
-        """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache.
-        out_rows (training): the samples whose H^S, H^P the head reads. The expert reads only K/V (and the target
-        read-out, taken before the last layer), so nothing else needs the last layer's output: computing it for
-        those rows alone gives the same values and gradients and saves a last-layer backward over the whole batch
-        (10% of a `full` step, train.py --bench)."""
+    def encode(self, obs):
+        """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache."""
         ids, text_mask = (x.to(obs["rgb"].device) for x in self.tokenizer.encode(obs["instruction"]))
         world = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None
-        h, kv, mask, feat, text = self.backbone(obs["rgb"], ids, text_mask, world, out_rows)
+        h, kv, mask, feat, text = self.backbone(obs["rgb"], ids, text_mask, world)
         n_vl = h.shape[1] - (0 if world is None else world.shape[1])
         h_s = h_p = None
         if world is not None:
@@ -494,7 +470,7 @@ class Policy(nn.Module):
         target = None
         if self.target_head is not None:  # (B, 2, 3) metres; the layer outputs decimetres, unit-scale targets
             target = self.target_head(text).unflatten(1, (2, 3)) / 10
-        return Prefix(kv, mask, None if out_rows is not None else h[:, :n_vl], h_s, h_p, feat, state, target)
+        return Prefix(kv, mask, h[:, :n_vl], h_s, h_p, feat, state, target)
 
     def velocity(self, prefix, x_t, t):
         """v(x_t, t | prefix), normalised action units. x_t (B, H_a, A), t (B,) -> (B, H_a, A)."""
@@ -503,10 +479,7 @@ class Policy(nn.Module):
     def forward(self, batch, noise=None, time=None, world_index=None):
         """Training forward: flow-matching velocity and target, and (with a head) the decoded worlds of the
         samples world_index (default all; decoding only the samples that will be rendered saves the head's cost)."""
-        B = batch["rgb"].shape[0]
-        rows = torch.arange(B, device=batch["rgb"].device) if world_index is None else world_index
-        with record_function("backbone"):
-            prefix = self.encode(batch, rows if self.head is not None else rows[:0])  # none: pi05, tokens
+        prefix = self.encode(batch)
         actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H_a, A)
         noise = torch.randn_like(actions) if noise is None else noise  # (B, H_a, A)
         if time is None:
@@ -515,19 +488,17 @@ class Policy(nn.Module):
             time = time * (1 - self.cfg.time_eps) + self.cfg.time_eps
         t = time[:, None, None]  # (B, 1, 1)
         x_t = t * noise + (1 - t) * actions  # (B, H_a, A), t = 1 is pure noise
-        with record_function("expert"):
-            v = self.velocity(prefix, x_t, time)  # (B, H_a, A)
+        v = self.velocity(prefix, x_t, time)  # (B, H_a, A)
         world = None
         if self.head is not None:
-            with record_function("head"):
-                world = self.decode_world(prefix, batch, rows)
+            rows = torch.arange(len(v), device=v.device) if world_index is None else world_index
+            world = self.decode_world(prefix, batch, rows)
         return {"v": v, "u": noise - actions, "world": world, "target": prefix.target}
 
     def decode_world(self, prefix, obs, rows):
-        """The World Representation Head on the samples `rows` of obs (training only); prefix: encode(obs) or
-        encode(obs, rows), whose H^S, H^P hold those rows alone."""
-        h_s, h_p = (prefix.h_s, prefix.h_p) if prefix.h_vl is None else (prefix.h_s[rows], prefix.h_p[rows])
-        return self.head(h_s, h_p, prefix.img_feat[rows], obs["K"][rows], obs["viewmat"][rows])
+        """The World Representation Head on the samples `rows` of obs (training only); prefix = encode(obs)."""
+        return self.head(prefix.h_s[rows], prefix.h_p[rows], prefix.img_feat[rows], obs["K"][rows],
+                         obs["viewmat"][rows])
 
     @torch.no_grad()
     def sample_actions(self, obs, noise=None, num_steps=None, prefix=None):

@@ -1,55 +1,42 @@
 """Differentiable 3D Gaussian splatting rasterizer in pure PyTorch.
 
-The classic 3DGS renderer (Kerbl et al. 2023) with the semantics of gsplat
-1.5.3's default `rasterization` (classic, packed=False, 16x16 tiles, "RGB+ED",
-no background: black), written for a CPU and to be read top to bottom:
+The classic 3DGS renderer (Kerbl et al. 2023) with the semantics of gsplat 1.5.3's default `rasterization` (classic,
+packed=False, 16x16 tiles, "RGB+ED", no background: black), written for a CPU and to be read top to bottom:
 
-1. Covariance (paper eq. 6).  Sigma = M M^T with M = R(q) diag(s) for unit
-   quaternion q and scales s: positive semi-definite by construction.
-2. Projection (paper eq. 5, EWA).  t = W mu + t_w2c in the camera, pixel
-   (fx t_x / t_z + cx, fy t_y / t_z + cy), and Sigma_2d = (J W M)(J W M)^T
-   with J the Jacobian of that map at t, taken with t_x/t_z clamped to
-   [-(cx/fx + 0.3 tan_x), (W - cx)/fx + 0.3 tan_x], tan_x = W / (2 fx)
-   (likewise y): Gaussians far beside the view get no huge splats.
-3. Conic, box, culling (gsplat's fused projection kernel).  0.3 px^2 is
-   added to the diagonal of Sigma_2d; its inverse, the conic (a, b, c), gives
-   sigma = 0.5 (a dx^2 + c dy^2) + b dx dy for the offset (dx, dy) of the
-   mean from a pixel centre (j+0.5, i+0.5).  Box radii r = ceil(k sqrt(
-   Sigma_2d[x,x])), ceil(k sqrt(Sigma_2d[y,y])), k = min(3.33, sqrt(2 ln(255
-   o))) (`rasterization` hands gsplat's projection the opacities for this).
-   Culled: z outside [0.01, 1e10], det(Sigma_2d) <= 0, o < 1/255, both radii
-   0, a box off the image (mean + r <= 0 or mean - r >= size, per axis).
-4. Tiles (paper Sec. 6).  A Gaussian is listed in the 16x16 tiles
-   [floor((m - r)/16), ceil((m + r)/16)) per axis, each list near to far by
-   the camera z of the mean (ties: index order), and is evaluated at every
-   pixel of every tile it is listed in.
-5. Compositing (paper eq. 3), per pixel along its tile's list: skip if sigma
-   < 0; alpha = min(0.999, o exp(-sigma)); skip if alpha < 1/255; stop, and
-   draw neither it nor any behind it, once T (1 - alpha) <= 1e-4; else add
-   w (rgb, z, 1) with w = alpha T, T *= 1 - alpha.  rgb = sum w rgb + T
-   background, alpha = 1 - T, depth = sum w z / max(alpha, 1e-10) (expected
-   depth).  T only falls along the list, so the loop is a threshold on a
-   cumulative product: whole-tensor operations on (blocks, pixels, K).
+1. Covariance (paper eq. 6).  Sigma = M M^T with M = R(q) diag(s) for unit quaternion q and scales s: positive
+   semi-definite by construction.
+2. Projection (paper eq. 5, EWA).  t = W mu + t_w2c in the camera, pixel (fx t_x / t_z + cx, fy t_y / t_z + cy),
+   and Sigma_2d = (J W M)(J W M)^T with J the Jacobian of that map at t, taken with t_x/t_z clamped to
+   [-(cx/fx + 0.3 tan_x), (W - cx)/fx + 0.3 tan_x], tan_x = W / (2 fx) (likewise y): Gaussians far beside the view
+   get no huge splats.
+3. Conic, box, culling (gsplat's fused projection kernel).  0.3 px^2 is added to the diagonal of Sigma_2d; its
+   inverse, the conic (a, b, c), gives sigma = 0.5 (a dx^2 + c dy^2) + b dx dy for the offset (dx, dy) of the mean
+   from a pixel centre (j+0.5, i+0.5).  Box radii r = ceil(k sqrt(Sigma_2d[x,x])), ceil(k sqrt(Sigma_2d[y,y])),
+   k = min(3.33, sqrt(2 ln(255 o))) (`rasterization` hands gsplat's projection the opacities for this).  Culled:
+   z outside [0.01, 1e10], det(Sigma_2d) <= 0, o < 1/255, both radii 0, a box off the image (mean + r <= 0 or
+   mean - r >= size, per axis).
+4. Tiles (paper Sec. 6).  A Gaussian is listed in the 16x16 tiles [floor((m - r)/16), ceil((m + r)/16)) per axis,
+   each list near to far by the camera z of the mean (ties: index order), and is evaluated at every pixel of every
+   tile it is listed in.
+5. Compositing (paper eq. 3), per pixel along its tile's list: skip if sigma < 0; alpha = min(0.999, o exp(-sigma));
+   skip if alpha < 1/255; stop, and draw neither it nor any behind it, once T (1 - alpha) <= 1e-4; else add
+   w (rgb, z, 1) with w = alpha T, T *= 1 - alpha.  rgb = sum w rgb + T background, alpha = 1 - T, depth =
+   sum w z / max(alpha, 1e-10) (expected depth).  T only falls along the list, so the loop is a threshold on a
+   cumulative product.
 
-Only the computing is ours.  The box with k = sqrt(2 ln(255 o)) bounds the
-ellipse o exp(-sigma) = 1/255, so for o <= 1 pixels outside it are skipped
-anyway: work goes in 8x8 blocks, each listing the Gaussians whose box reaches
-it, with the image of 16x16 tiles.  For o > 1 (allowed, as in gsplat; k is
-capped at 3.33) a block takes its whole tile's list.  (gsplat's pure-PyTorch
-_torch_impl.py uses k = 3.33 always: other tile lists, the same image for
-o <= 1, as sqrt(2 ln 255) < 3.33.)  sigma is computed as a sum of squares,
-(s dx + t dy)^2 + e dy^2, never < 0, and alpha as exp(log o - sigma):
-changes at rounding level.  Against a transcription of gsplat 1.5.3's
-kernels (the tests; 500 to 3000 Gaussians, 64x64 to 128x128): rgb, depth and
-alpha within 1e-14 in float64, 6e-6 in float32, where a pair whose alpha
-rounds across 1/255 could still differ by ~4e-3 (not seen in those scenes).
+`rasterize_dense` is that definition for every (pixel, Gaussian) pair with plain autograd: read it first. The
+tiled `rasterize`, which training calls, gives the same image and gradients (the tests) for a fraction of the work
+(`python splat.py --bench`; a `full` training step takes 2.1x as long with the dense one). Only its computing is
+ours.  The box with k = sqrt(2 ln(255 o)) bounds the ellipse o exp(-sigma) = 1/255, so for o <= 1 pixels outside it
+are skipped anyway: work goes in 8x8 blocks, each listing the Gaussians whose box reaches it, with the image of
+16x16 tiles.  For o > 1 (allowed, as in gsplat; k is capped at 3.33) a block takes its whole tile's list.
+(gsplat's pure-PyTorch _torch_impl.py uses k = 3.33 always: other tile lists, the same image for o <= 1, as
+sqrt(2 ln 255) < 3.33.)  sigma is computed as a sum of squares, (s dx + t dy)^2 + e dy^2, never < 0, so log alpha
+splits into terms per pixel row and column of a block, and alpha as exp(log o - sigma): changes at rounding level.
+Blocks, longest list first, go in cache-sized runs, each padded only to its own longest list.  Against a
+transcription of gsplat 1.5.3's kernels (the tests; 500 to 3000 Gaussians, 64x64 to 128x128): rgb, depth and alpha
+within 1e-12 in float64 and 1e-4 in float32, where a pair whose alpha rounds across 1/255 may differ more.
 
-Speed.  In that form log alpha splits into terms per pixel row and column of
-a block: about ten cheap passes remain.  Blocks, longest list first, go in
-cache-sized runs, each padded only to its own longest list, and that stage
-has a hand-written backward (_RenderTiles; autograd would store a dozen
-tensors of that size and is 1.5-3x slower).  rasterize_dense (all pairs,
-gsplat's formulas, plain autograd) checks it; `python splat.py --bench`.
 Also here: sh_to_color (degree-1 spherical harmonics) and camera_centers.
 """
 import argparse
@@ -65,7 +52,6 @@ BLUR = 0.3            # px^2 added to the 2D covariance diagonal (gsplat's eps2d
 FOV_SLACK = 0.3       # J is clamped to tan(half fov) * 0.3 beyond the image edge
 EXTEND = 3.33         # gsplat's largest box half-width, in standard deviations
 ALPHA_MIN, ALPHA_MAX = 1.0 / 255.0, 0.999   # 1 - alpha >= 0.001: T never reaches 0
-LOG_ALPHA_MAX = math.log(ALPHA_MAX) - 1e-6  # exp() of anything below stays below ALPHA_MAX
 T_MIN = 1e-4
 TILE_SIZE = 16        # gsplat's tiles: part of the semantics (step 4)
 BLOCK = 8             # compute blocks, BLOCK divides TILE_SIZE: speed only
@@ -73,8 +59,8 @@ SH_C0, SH_C1 = 0.28209479177387814, 0.4886025119029199
 
 
 def _check(name, x, shape, like=None):
-    """Raise ValueError unless x is a finite floating tensor of `shape` (None: any
-    size) with the dtype and device of `like`."""
+    """Raise ValueError unless x is a finite floating tensor of `shape` (None: any size) with the dtype and device of
+    `like`."""
     if not isinstance(x, torch.Tensor) or not x.is_floating_point():
         raise ValueError(f"{name} must be a floating point tensor")
     if x.dim() != len(shape) or any(s not in (None, d) for s, d in zip(shape, x.shape)):
@@ -103,7 +89,7 @@ def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, 
         raise ValueError("Ks must have positive focal lengths fx = K[0,0], fy = K[1,1]")
 
 
-# 1. Covariance -----------------------------------------------------------------
+# 1. Covariance -------------------------------------------------------------------------------------------------------
 
 def quat_to_rotmat(quats):
     """Rotation matrices (..., 3, 3) of quaternions (..., 4), wxyz, normalised here."""
@@ -121,14 +107,12 @@ def covariance_factor(quats, scales):
     return quat_to_rotmat(quats) * scales[..., None, :]                # scales the columns of R
 
 
-# 2. + 3. Projection, conic, box and culling ------------------------------------------
+# 2. + 3. Projection, conic, box and culling --------------------------------------------------------------------------
 
 def project_gaussians(means, quats, scales, viewmats, Ks, width, height, opacities=None):
-    """Screen-space Gaussians as gsplat's fused projection: mean2d (B,N,2) px,
-    conic (B,N,3) = (a, b, c), depth (B,N) camera z, radii (B,N,2) long = box
-    half-widths in x, y (0 if culled) and valid (B,N).  Without opacities the
-    box uses k = 3.33 and opacity is not culled on.  Culled ones get finite
-    stand-ins."""
+    """Screen-space Gaussians as gsplat's fused projection: mean2d (B,N,2) px, conic (B,N,3) = (a, b, c), depth (B,N)
+    camera z, radii (B,N,2) long = box half-widths in x, y (0 if culled) and valid (B,N). Without opacities the box uses
+    k = 3.33 and opacity is not culled on. Culled ones get finite stand-ins."""
     W = viewmats[:, :3, :3]                                            # (B, 3, 3) world to camera
     mean_c = torch.einsum("bij,bnj->bni", W, means) + viewmats[:, None, :3, 3]   # (B, N, 3)
     WM = torch.einsum("bij,bnjk->bnik", W, covariance_factor(quats, scales))    # (B, N, 3, 3)
@@ -167,19 +151,87 @@ def project_gaussians(means, quats, scales, viewmats, Ks, width, height, opaciti
 
 
 def _tile_range(mean2d, radii, tile, width, height):
-    """Tiles of side `tile` that a box touches, as gsplat's tile intersection:
-    first (inclusive) and end (exclusive) tile, x and y, (B,N,2) long each."""
+    """Tiles of side `tile` that a box touches, as gsplat's tile intersection: first (inclusive) and end (exclusive)
+    tile, x and y, (B,N,2) long each."""
     m, r = mean2d.detach() / tile, radii.to(mean2d.dtype) / tile
     n = torch.tensor([-(-width // tile), -(-height // tile)], device=m.device)
     return (torch.minimum(torch.floor(m - r).clamp_min(0).long(), n),
             torch.minimum(torch.ceil(m + r).clamp_min(0).long(), n))
 
 
+# The definition: every (pixel, Gaussian) pair ------------------------------------------------------------------------
+
+def _finish(acc, background):
+    """acc (B, 5, H, W) = sum w*rgb, sum w*z, sum w  ->  rgb, depth, alpha."""
+    rgb, alpha = acc[:, :3], acc[:, 4:5]                               # (B, 3, H, W), (B, 1, H, W)
+    if background is not None:
+        rgb = rgb + (1 - alpha) * background[:, :, None, None]         # T_final = 1 - sum w
+    return rgb, acc[:, 3:4] / alpha.clamp_min(1e-10), alpha
+
+
+def rasterize_dense(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                    background=None):
+    """Reference for `rasterize`: same arguments and result, gsplat's formulas for every (pixel, Gaussian) pair, a pair
+    evaluated iff the pixel's 16x16 tile is in the Gaussian's tile range (memory B * N * H * W), plain autograd."""
+    _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, background)
+    dev = means.device
+    mean2d, conic, depth, radii, valid = project_gaussians(means, quats, scales, viewmats, Ks,
+                                                           width, height, opacities)
+    t0, t1 = _tile_range(mean2d, radii, TILE_SIZE, width, height)      # (B, N, 2) each
+    tx = torch.arange(width, device=dev) // TILE_SIZE                  # (W,) tile column of a pixel
+    ty = torch.arange(height, device=dev) // TILE_SIZE                 # (H,)
+    in_x = (t0[..., 0, None] <= tx) & (tx < t1[..., 0, None])          # (B, N, W)
+    in_y = (t0[..., 1, None] <= ty) & (ty < t1[..., 1, None])          # (B, N, H)
+    listed = valid[..., None, None] & in_y[..., :, None] & in_x[..., None, :]   # (B, N, H, W)
+    centre = functools.partial(torch.arange, dtype=means.dtype, device=dev)
+    dx = mean2d[..., 0, None, None] - (centre(width) + 0.5)            # (B, N, 1, W)
+    dy = mean2d[..., 1, None, None] - (centre(height) + 0.5)[:, None]  # (B, N, H, 1)
+    a, b, c = (conic[..., i, None, None] for i in range(3))
+    sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy            # (B, N, H, W)
+    sigma = torch.where(listed & (sigma >= 0), sigma, math.inf)        # inf: alpha 0, no NaN grads
+    alpha = (opacities[..., None, None] * torch.exp(-sigma)).clamp_max(ALPHA_MAX)
+    alpha = torch.where(alpha >= ALPHA_MIN, alpha, 0.0)
+    order = torch.sort(torch.where(valid, depth.detach(), math.inf), dim=1, stable=True).indices
+    alpha = alpha.gather(1, order[..., None, None].expand_as(alpha))   # near to far along dim 1
+    T_after = torch.cumprod(1 - alpha, dim=1)                          # T_{k+1}
+    T_before = torch.cat([torch.ones_like(T_after[:, :1]), T_after[:, :-1]], dim=1)
+    w = torch.where(T_after > T_MIN, alpha * T_before, 0.0)            # (B, N, H, W)
+    feats = torch.cat([colors, depth[..., None], torch.ones_like(depth[..., None])], -1)
+    feats = feats.gather(1, order[..., None].expand_as(feats))         # (B, N, 5)
+    return _finish(torch.einsum("bnhw,bnf->bfhw", w, feats), background)
+
+
+# View-dependent colour ------------------------------------------------------------------------------------------------
+
+def camera_centers(viewmats):
+    """World-frame camera centres (B, 3) of world-to-camera matrices (B, 4, 4): -R^T t."""
+    _check("viewmats", viewmats, (None, 4, 4))
+    return -torch.einsum("bji,bj->bi", viewmats[:, :3, :3], viewmats[:, :3, 3])
+
+
+def sh_to_color(sh, means, cam_centers):
+    """rgb (B,N,3) of degree-1 spherical harmonics sh (B,N,4,3) (per channel: DC, then the three degree-1 coefficients)
+    seen from cam_centers (B,3): C0 sh0 + C1 (-y sh1 + z sh2 - x sh3) + 0.5, clamped at 0, with (x, y, z) the unit
+    direction from the camera to the mean (the 3DGS / gsplat convention)."""
+    _check("sh", sh, (None, None, 4, 3))
+    B, N = sh.shape[:2]
+    _check("means", means, (B, N, 3), sh)
+    _check("cam_centers", cam_centers, (B, 3), sh)
+    d = means - cam_centers[:, None, :]                                # (B, N, 3)
+    x, y, z = (d * torch.rsqrt((d * d).sum(-1, keepdim=True).clamp_min(1e-24))).split(1, -1)
+    rgb = SH_C0 * sh[..., 0, :] + SH_C1 * (-y * sh[..., 1, :] + z * sh[..., 2, :]
+                                           - x * sh[..., 3, :])
+    return (rgb + 0.5).clamp_min(0.0)
+
+
+# Speed layer: the tiled renderer that training calls ------------------------------------------------------------------
+# 4. Tile binning and depth sort, then 5. per-pixel opacity and compositing over (blocks, pixels, K): with the
+# Gaussians innermost, broadcasts and the scans along K run over contiguous memory.
+
 def _prepare(means, quats, scales, opacities, colors, viewmats, Ks, width, height):
-    """Rows for the pixel stage, table (B,N,10) = mean2d, s, t, e, log(opacity),
-    rgb, z with sigma = (s dx + t dy)^2 + e dy^2: s = sqrt(a/2), t = b / (2 s),
-    e = c/2 - t^2 >= 0 as the conic is positive definite.  Also mean2d, radii,
-    valid and order (B,N), near to far.  Culled Gaussians become null rows."""
+    """Rows for the pixel stage, table (B,N,10) = mean2d, s, t, e, log(opacity), rgb, z with sigma = (s dx + t dy)^2 + e
+    dy^2: s = sqrt(a/2), t = b / (2 s), e = c/2 - t^2 >= 0 as the conic is positive definite. Also mean2d, radii, valid
+    and order (B,N), near to far. Culled Gaussians become null rows."""
     mean2d, conic, depth, radii, valid = project_gaussians(means, quats, scales, viewmats, Ks,
                                                            width, height, opacities)
     a, b, c = conic.unbind(-1)                                         # (B, N) each
@@ -198,14 +250,11 @@ def _null_gaussian(table):
     return torch.cat([table.new_zeros(5), table.new_full((1,), -math.inf), table.new_zeros(4)])
 
 
-# 4. Tile binning and depth sort --------------------------------------------------
-
 def _bin_blocks(mean2d, radii, valid, order, opacities, width, height):
-    """Near-to-far lists per BLOCK x BLOCK block, longest first: idx (Tn, K) of
-    flat indices b*N + n (padding B*N: the null row), block ids (Tn,) =
-    (b * blocks_y + block_row) * blocks_x + block_column, list lengths (Tn,).
-    A block lists the Gaussians whose 16x16 tile list holds its tile and, for
-    o <= 1, whose box reaches the block (elsewhere alpha < 1/255: skipped)."""
+    """Near-to-far lists per BLOCK x BLOCK block, longest first: idx (Tn, K) of flat indices b*N + n (padding B*N: the
+    null row), block ids (Tn,) = (b * blocks_y + block_row) * blocks_x + block_column, list lengths (Tn,). A block lists
+    the Gaussians whose 16x16 tile list holds its tile and, for o <= 1, whose box reaches the block (elsewhere alpha <
+    1/255: skipped)."""
     B, N = valid.shape
     dev = mean2d.device
     blocks_x, blocks_y = -(-width // BLOCK), -(-height // BLOCK)
@@ -240,19 +289,15 @@ def _bin_blocks(mean2d, radii, valid, order, opacities, width, height):
     return idx, blocks[by_len].long(), lengths[by_len]
 
 
-# 5. Per-pixel opacity and front-to-back compositing ------------------------------
-# Layout (blocks, pixels, K): with the Gaussians innermost, broadcasts and the
-# scans along K run over contiguous memory.
-
 def _offsets(g, xs, ys):
-    """mean2d - pixel centre of rows g (M, K, 10) at columns xs (M, Wt) and
-    rows ys (M, Ht): dx (M, Wt, K), dy (M, Ht, K)."""
+    """mean2d - pixel centre of rows g (M, K, 10) at columns xs (M, Wt) and rows ys (M, Ht): dx (M, Wt, K), dy (M, Ht,
+    K)."""
     return g[:, None, :, 0] - (xs[:, :, None] + 0.5), g[:, None, :, 1] - (ys[:, :, None] + 0.5)
 
 
 def _footprint(g, xs, ys):
-    """log alpha at pixel (row i, column j) = v_i - (ux_j + uy_i)^2 with ux = s dx,
-    uy = t dy, v = log(o) - e dy^2: ux (M, Wt, K), uy and v (M, Ht, K)."""
+    """log alpha at pixel (row i, column j) = v_i - (ux_j + uy_i)^2 with ux = s dx, uy = t dy, v = log(o) - e dy^2: ux
+    (M, Wt, K), uy and v (M, Ht, K)."""
     _, _, s, t, e, log_o = g[..., :6].unbind(-1)                       # (M, K) each
     dx, dy = _offsets(g, xs, ys)
     return s[:, None, :] * dx, t[:, None, :] * dy, log_o[:, None, :] - e[:, None, :] * dy * dy
@@ -275,15 +320,11 @@ def _alpha(ux, uy, v):
 
 
 def _weights(alpha):
-    """w_k = alpha_k T_k = T_{k+1} alpha_k / (1 - alpha_k) for alpha (M, P, K), near to far.
-
-    Zeroing T_{k+1} <= 1e-4 removes exactly the Gaussian that stops the pixel
-    and all behind it, as T only decreases along k.  Returns w, T_{k+1}, ratio.
-    """
+    """w_k = alpha_k T_k = T_{k+1} alpha_k / (1 - alpha_k) for alpha (M, P, K), near to far. Zeroing T_{k+1} <= 1e-4
+    removes exactly the Gaussian that stops the pixel and all behind it, as T only decreases along k."""
     one_minus = 1 - alpha
-    T = F.threshold(torch.cumprod(one_minus, dim=-1), T_MIN, 0.0)      # (M, P, K)
-    ratio = alpha / one_minus
-    return T * ratio, T, ratio
+    T = F.threshold(torch.cumprod(one_minus, dim=-1), T_MIN, 0.0)      # (M, P, K) T_{k+1}
+    return T * (alpha / one_minus)
 
 
 def _feats(g):
@@ -292,8 +333,8 @@ def _feats(g):
 
 
 def _runs(lengths, pixels, budget=1 << 18):
-    """Cut the blocks, longest list first, into runs of about `budget` pairs
-    (pixel, Gaussian), each padded only to its own longest list: [(slice, K)]."""
+    """Cut the blocks, longest list first, into runs of about `budget` pairs (pixel, Gaussian), each padded only to its
+    own longest list: [(slice, K)]."""
     runs, start, lengths = [], 0, lengths.tolist()
     while start < len(lengths):
         stop = min(len(lengths), start + max(1, budget // (lengths[start] * pixels)))
@@ -302,68 +343,21 @@ def _runs(lengths, pixels, budget=1 << 18):
     return runs
 
 
-class _RenderTiles(torch.autograd.Function):
-    """Packed blocks g (Tn, K, 10) -> (Tn, P, 5) sums of w * (rgb, z, 1), run by run.
-    Saves T and ratio, two (r, P, K) tensors per run, for a hand-written backward."""
-
-    @staticmethod
-    def forward(ctx, g, xs, ys, runs):
-        out = g.new_zeros(g.shape[0], ys.shape[1] * xs.shape[1], 5)
-        ctx.saved, ctx.runs = [], runs
-        for s, K in runs:
-            w, T, ratio = _weights(_alpha(*_footprint(g[s, :K], xs[s], ys[s])))   # (r, P, K)
-            out[s] = torch.bmm(w, _feats(g[s, :K]))
-            ctx.saved.append((T, ratio))
-        ctx.save_for_backward(g, xs, ys)
-        return out
-
-    @staticmethod
-    def backward(ctx, grad_out):                                       # (Tn, P, 5)
-        g, xs, ys = ctx.saved_tensors
-        grad = torch.zeros_like(g)
-        for (s, K), (T, ratio) in zip(ctx.runs, ctx.saved):
-            gs, go = g[s, :K], grad_out[s]                             # (r, K, 10), (r, P, 5)
-            w = T * ratio                                              # (r, P, K)
-            grad[s, :K, 6:10] = torch.bmm(w.transpose(1, 2), go)[..., :4]   # rgb, z
-            gw = torch.bmm(go, _feats(gs).transpose(1, 2))             # (r, P, K) dL/dw_k
-            csum = torch.cumsum(w * gw, dim=-1)
-            minus_behind = csum - csum[..., -1:]                       # -sum_{j>k} w_j dL/dw_j
-            # alpha_k enters w_k = alpha_k T_k and, as (1 - alpha_k), each w_j behind it:
-            # q_k = alpha_k dL/dalpha_k = dL/dlog_alpha_k = ratio_k (T_{k+1} dL/dw_k - behind_k)
-            q = ratio * torch.addcmul(minus_behind, T, gw)
-            if gs[..., 5].max() >= LOG_ALPHA_MAX:                      # some alpha may be clamped
-                alpha = _alpha(*_footprint(gs, xs[s], ys[s]))
-                q = torch.where(alpha < ALPHA_MAX, q, 0.0)             # min(0.999, .) is flat there
-            q = q.unflatten(1, (ys.shape[1], xs.shape[1]))             # (r, Ht, Wt, K)
-            _, _, s_, t, e, _ = gs[..., :6].unbind(-1)                 # (r, K) each
-            dx, dy = _offsets(gs, xs[s], ys[s])                        # (r, Wt, K), (r, Ht, K)
-            uq = ((s_[:, None] * dx)[:, None] + (t[:, None] * dy)[:, :, None]).mul_(q)
-            g_ux, g_uy, g_v = -2 * uq.sum(1), -2 * uq.sum(2), q.sum(2)  # log_alpha = v - u^2
-            g_vdy = g_v * dy                                           # ux = s dx, uy = t dy,
-            grad[s, :K, :6] = torch.stack([                            # v = log(o) - e dy^2
-                s_ * g_ux.sum(1), t * g_uy.sum(1) - 2 * e * g_vdy.sum(1),   # mx, my
-                (g_ux * dx).sum(1), (g_uy * dy).sum(1), -(g_vdy * dy).sum(1),   # s, t, e
-                g_v.sum(1)], dim=-1)                                   # log(o)
-        return grad, None, None, None
-
-
-def _finish(acc, background):
-    """acc (B, 5, H, W) = sum w*rgb, sum w*z, sum w  ->  rgb, depth, alpha."""
-    rgb, alpha = acc[:, :3], acc[:, 4:5]                               # (B, 3, H, W), (B, 1, H, W)
-    if background is not None:
-        rgb = rgb + (1 - alpha) * background[:, :, None, None]         # T_final = 1 - sum w
-    return rgb, acc[:, 3:4] / alpha.clamp_min(1e-10), alpha
+def _composite(g, xs, ys, runs):
+    """Packed blocks g (Tn, K, 10) -> (Tn, P, 5) sums of w * (rgb, z, 1), run by run (plain autograd)."""
+    if not runs:                                # nothing in view: an empty result that still belongs to the graph
+        return g.sum() * g.new_zeros(0, ys.shape[1] * xs.shape[1], 5)
+    return torch.cat([torch.bmm(_weights(_alpha(*_footprint(g[s, :K], xs[s], ys[s]))), _feats(g[s, :K]))
+                      for s, K in runs])
 
 
 def rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
               background=None):
     """Render B independent images: rgb (B,3,H,W), depth (B,1,H,W), alpha (B,1,H,W).
 
-    means (B,N,3) world frame; quats (B,N,4) wxyz; scales (B,N,3) and
-    opacities (B,N) activated; colors (B,N,3); viewmats (B,4,4) world to
-    camera, OpenCV axes (x right, y down, z forward); Ks (B,3,3) pixel
-    intrinsics (skew ignored); background (B,3) or None (black).
-    """
+    means (B,N,3) world frame; quats (B,N,4) wxyz; scales (B,N,3) and opacities (B,N) activated; colors (B,N,3);
+    viewmats (B,4,4) world to camera, OpenCV axes (x right, y down, z forward); Ks (B,3,3) pixel intrinsics (skew
+    ignored); background (B,3) or None (black)."""
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
                   background)
     B = means.shape[0]
@@ -377,71 +371,14 @@ def rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, heig
     offs = torch.arange(BLOCK, device=means.device)
     xs = (blocks % nx)[:, None] * BLOCK + offs                         # (Tn, BLOCK) pixel columns
     ys = (blocks // nx % ny)[:, None] * BLOCK + offs                   # (Tn, BLOCK) pixel rows
-    out = _RenderTiles.apply(g, xs, ys, _runs(lengths, BLOCK * BLOCK))   # (Tn, BLOCK^2, 5)
+    out = _composite(g, xs, ys, _runs(lengths, BLOCK * BLOCK))         # (Tn, BLOCK^2, 5)
 
     acc = out.new_zeros(B * ny * nx, BLOCK * BLOCK, 5).index_copy(0, blocks, out)
     acc = acc.view(B, ny, nx, BLOCK, BLOCK, 5).permute(0, 5, 1, 3, 2, 4)
     return _finish(acc.reshape(B, 5, ny * BLOCK, nx * BLOCK)[:, :, :height, :width], background)
 
 
-def rasterize_dense(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                    background=None):
-    """Reference for `rasterize`: same arguments and result, gsplat's formulas
-    for every (pixel, Gaussian) pair, a pair evaluated iff the pixel's 16x16
-    tile is in the Gaussian's tile range (memory B * N * H * W), plain autograd."""
-    _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, background)
-    dev = means.device
-    mean2d, conic, depth, radii, valid = project_gaussians(means, quats, scales, viewmats, Ks,
-                                                           width, height, opacities)
-    t0, t1 = _tile_range(mean2d, radii, TILE_SIZE, width, height)      # (B, N, 2) each
-    tx = torch.arange(width, device=dev) // TILE_SIZE                  # (W,) tile column of a pixel
-    ty = torch.arange(height, device=dev) // TILE_SIZE                 # (H,)
-    in_x = (t0[..., 0, None] <= tx) & (tx < t1[..., 0, None])          # (B, N, W)
-    in_y = (t0[..., 1, None] <= ty) & (ty < t1[..., 1, None])          # (B, N, H)
-    listed = valid[..., None, None] & in_y[..., :, None] & in_x[..., None, :]   # (B, N, H, W)
-    centre = functools.partial(torch.arange, dtype=means.dtype, device=dev)
-    dx = mean2d[..., 0, None, None] - (centre(width) + 0.5)            # (B, N, 1, W)
-    dy = mean2d[..., 1, None, None] - (centre(height) + 0.5)[:, None]  # (B, N, H, 1)
-    a, b, c = (conic[..., i, None, None] for i in range(3))
-    sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy            # (B, N, H, W)
-    sigma = torch.where(listed & (sigma >= 0), sigma, math.inf)        # inf: alpha 0, no NaN grads
-    alpha = (opacities[..., None, None] * torch.exp(-sigma)).clamp_max(ALPHA_MAX)
-    alpha = torch.where(alpha >= ALPHA_MIN, alpha, 0.0)
-    order = torch.sort(torch.where(valid, depth.detach(), math.inf), dim=1, stable=True).indices
-    alpha = alpha.gather(1, order[..., None, None].expand_as(alpha))   # near to far along dim 1
-    T_after = torch.cumprod(1 - alpha, dim=1)                          # T_{k+1}
-    T_before = torch.cat([torch.ones_like(T_after[:, :1]), T_after[:, :-1]], dim=1)
-    w = torch.where(T_after > T_MIN, alpha * T_before, 0.0)            # (B, N, H, W)
-    feats = torch.cat([colors, depth[..., None], torch.ones_like(depth[..., None])], -1)
-    feats = feats.gather(1, order[..., None].expand_as(feats))         # (B, N, 5)
-    return _finish(torch.einsum("bnhw,bnf->bfhw", w, feats), background)
-
-
-# View-dependent colour -------------------------------------------------------------
-
-def camera_centers(viewmats):
-    """World-frame camera centres (B, 3) of world-to-camera matrices (B, 4, 4): -R^T t."""
-    _check("viewmats", viewmats, (None, 4, 4))
-    return -torch.einsum("bji,bj->bi", viewmats[:, :3, :3], viewmats[:, :3, 3])
-
-
-def sh_to_color(sh, means, cam_centers):
-    """rgb (B,N,3) of degree-1 spherical harmonics sh (B,N,4,3) (per channel: DC,
-    then the three degree-1 coefficients) seen from cam_centers (B,3):
-    C0 sh0 + C1 (-y sh1 + z sh2 - x sh3) + 0.5, clamped at 0, with (x, y, z) the
-    unit direction from the camera to the mean (the 3DGS / gsplat convention)."""
-    _check("sh", sh, (None, None, 4, 3))
-    B, N = sh.shape[:2]
-    _check("means", means, (B, N, 3), sh)
-    _check("cam_centers", cam_centers, (B, 3), sh)
-    d = means - cam_centers[:, None, :]                                # (B, N, 3)
-    x, y, z = (d * torch.rsqrt((d * d).sum(-1, keepdim=True).clamp_min(1e-24))).split(1, -1)
-    rgb = SH_C0 * sh[..., 0, :] + SH_C1 * (-y * sh[..., 1, :] + z * sh[..., 2, :]
-                                           - x * sh[..., 3, :])
-    return (rgb + 0.5).clamp_min(0.0)
-
-
-# Benchmark -------------------------------------------------------------------------
+# Benchmark ------------------------------------------------------------------------------------------------------------
 
 def bench_scene(batch, n, size, seed=0):
     """n Gaussians of 1-3 cm at 0.5-1 m depth, spread a little wider than a 60 degree view."""

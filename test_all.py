@@ -1058,27 +1058,6 @@ def test_prefix_never_sees_expert_tokens(variant):
     assert all(torch.equal(k, k0) and torch.equal(v, v0) for (k, v), (k0, v0) in zip(prefix.kv, kv))  # cache intact
 
 
-def test_last_layer_on_head_rows_only_is_exact():
-    """Training encodes with out_rows: the last layer computes only the world tokens the head reads. Values,
-    K/V and gradients must equal the whole-batch computation."""
-    cfg = tiny_cfg("full")
-    policy, batch = make_policy(cfg), make_batch(cfg)
-    rows = torch.tensor([1])
-    whole, part = policy.encode(batch), policy.encode(batch, rows)
-    assert part.h_vl is None and part.h_s.shape == (1, cfg.n_state_tokens, cfg.d_model)
-    assert torch.allclose(part.h_s, whole.h_s[rows], atol=1e-6) and torch.allclose(part.h_p, whole.h_p[rows], atol=1e-6)
-    assert all(torch.equal(k, k0) and torch.equal(v, v0) for (k, v), (k0, v0) in zip(part.kv, whole.kv))
-    grads = []
-    for prefix in (lambda: policy.encode(batch), lambda: policy.encode(batch, rows)):
-        policy.zero_grad()
-        p = prefix()
-        h_s, h_p = (p.h_s, p.h_p) if p.h_vl is None else (p.h_s[rows], p.h_p[rows])
-        ((h_s ** 2).sum() + h_p.sum() + sum(k.sum() for k, _ in p.kv)).backward()
-        grads.append([q.grad.clone() for q in policy.backbone.parameters()])
-    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(*grads))
-    assert policy.encode(batch, rows[:0]).h_s.shape[0] == 0             # pi05-like: no output rows at all
-
-
 @pytest.mark.parametrize("variant", TOKEN_VARIANTS)
 def test_world_tokens_condition_the_expert(variant):
     cfg = tiny_cfg(variant)
@@ -1097,77 +1076,30 @@ def test_world_tokens_condition_the_expert(variant):
 
 
 def test_detached_image_features_keep_the_head_out_of_the_stem():
-    """sg[f^img]: the colours (all that RGB supervises besides geometry) send no gradient into the stem."""
-    grads = []
-    for detach in (False, True):
-        cfg = tiny_cfg("current", detach_image_features=detach)
-        policy, batch = make_policy(cfg), make_batch(cfg)
-        world = policy(batch)["world"]
-        world["sh"].sum().backward()                                     # H_app(sg[F^geo], f^img)
-        grads.append(sum(float(p.grad.abs().sum()) for p in policy.backbone.stem.parameters() if p.grad is not None))
-    assert grads[0] > 0 and grads[1] == 0
+    """sg[f^img]: the colours (all that RGB supervises besides geometry) send no gradient into the stem, while
+    the geometry (through the world tokens) does reach the backbone."""
+    cfg = tiny_cfg("current")
+    policy, batch = make_policy(cfg), make_batch(cfg)
+    world = policy(batch)["world"]
+    world["sh"].sum().backward(retain_graph=True)                        # H_app(sg[F^geo], f^img)
+    assert all(p.grad is None or (p.grad == 0).all() for p in policy.backbone.stem.parameters())
+    world["means"].sum().backward()
+    assert any(p.grad is not None and (p.grad != 0).any() for p in policy.backbone.layers.parameters())
 
 
-def test_fine_image_features_are_the_stems_map_at_the_field_resolution():
-    """fine_image_features hands H_app the stem's map where it reaches the field's size (one cell per Gaussian),
-    not the token grid; the policy's own tokens and keys are the same as without it."""
-    coarse, fine = make_policy(tiny_cfg("full", fine_image_features=False)), make_policy(tiny_cfg("full"))
-    fine.load_state_dict({k: v for k, v in coarse.state_dict().items() if not k.startswith("head.img_proj")},
-                         strict=False)
-    batch, cfg = make_batch(coarse.cfg), fine.cfg
+def test_image_features_are_the_stems_map_at_the_field_resolution():
+    """f^img is the stem's map where it reaches the field's size (one cell per Gaussian), not the token grid."""
+    fine = make_policy(tiny_cfg("full"))
+    batch, cfg = make_batch(fine.cfg), fine.cfg
     with torch.no_grad():
-        p_c, p_f = coarse.encode(batch), fine.encode(batch)
+        p_f = fine.encode(batch)
         B, V = batch["rgb"].shape[:2]
         pix = torch.cat([batch["rgb"].flatten(0, 1) * 2 - 1, fine.backbone.coords.expand(B * V, -1, -1, -1)], 1)
         want = fine.backbone.stem[:2](pix).unflatten(0, (B, V))          # one stride-2 conv: 16 px -> the 8 field
     assert p_f.img_feat.shape == (B, V, cfg.stem_channels, cfg.field_size, cfg.field_size)
     assert torch.allclose(p_f.img_feat, want)
-    assert p_c.img_feat.shape[2:] == (cfg.d_model, 4, 4)                 # the token grid
-    assert all(torch.equal(a, b) for (ka, va), (kb, vb) in zip(p_c.kv, p_f.kv) for a, b in ((ka, kb), (va, vb)))
-    assert fine(batch)["world"]["sh"].shape == coarse(batch)["world"]["sh"].shape
-    with pytest.raises(ValueError, match="fine_image_features needs image_size = field_size"):
+    with pytest.raises(ValueError, match="image_size must be field_size"):
         tiny_cfg("full", field_size=16)
-
-
-def test_camera_frame_rays_make_the_world_tokens_blind_to_the_camera_pose():
-    for blind in (False, True):
-        cfg = tiny_cfg("tokens", camera_frame_rays=blind)
-        policy, batch = make_policy(cfg), make_batch(cfg)
-        moved = batch["viewmat"].clone()
-        moved[:, 0, :3, 3] += 0.2                                        # the agentview moved 20 cm
-        a, b = policy.world(batch["K"], batch["viewmat"]), policy.world(batch["K"], moved)
-        assert torch.equal(a, b) == blind
-    wider = batch["K"].clone()
-    wider[:, 0, :2, :2] *= 0.8                                           # the intrinsics still count
-    assert not torch.equal(policy.world(wider, batch["viewmat"]), a)
-
-
-def test_world_reads_sg_keeps_the_forward_and_cuts_the_world_tokens_gradient_into_the_image():
-    """world_reads_sg: the same prefix, the world tokens' outputs carry no gradient into the image (their route
-    into the image features is cut), and the image tokens' own keys still do."""
-    plain, cut = make_policy(tiny_cfg("full")), make_policy(tiny_cfg("full", world_reads_sg=True))
-    cut.load_state_dict(plain.state_dict())
-    batch = make_batch(plain.cfg)
-    cfg = plain.cfg
-    n_img = cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2  # the prefix's first keys
-    n_world = cfg.n_state_tokens + cfg.n_pred_tokens                      # its last keys
-    outs, g_imgs = [], []
-    for policy, reaches in ((plain, True), (cut, False)):
-        rgb = batch["rgb"].clone().requires_grad_()
-        p = policy.encode({**batch, "rgb": rgb})
-        outs.append(torch.cat([p.h_s, p.h_p], 1))
-        for world_out in (outs[-1], p.kv[-1][1][:, :, -n_world:]):  # outputs; L_act's K/V
-            g, = torch.autograd.grad(world_out.sum(), rgb, retain_graph=True, allow_unused=True)
-            assert (g is not None and g.abs().sum() > 0) == reaches
-        g_imgs.append(torch.autograd.grad(p.kv[-1][0][:, :, :n_img].sum(), rgb)[0])
-    assert torch.allclose(outs[0], outs[1], atol=1e-6)
-    # 2 layers: the image keys of the last layer see the first layer's world K/V, which never depend on the image,
-    # so their gradient into the image is the same with and without the cut (the image rows are not cut)
-    assert g_imgs[0].abs().sum() > 0 and torch.allclose(g_imgs[0], g_imgs[1], atol=1e-6)
-    torch.manual_seed(1)
-    w_plain = plain(batch)["world"]["sh"]
-    torch.manual_seed(1)
-    assert torch.allclose(w_plain, cut(batch)["world"]["sh"], atol=1e-5)  # the training path (out_rows) too
 
 
 def test_pi05_has_no_world_tokens_and_ignores_calibration():
@@ -1655,16 +1587,14 @@ def test_every_config_field_is_a_flag_and_tiny_is_a_preset():
 
 def test_bench_trains_with_the_model_flags_and_loss_weights_given(tiny_run, monkeypatch):
     data, _ = tiny_run
-    cfg, model_fields, w, _ = train.parse_args(tiny_args(data, "unused", "--no-fine-image-features",
+    cfg, model_fields, w, _ = train.parse_args(tiny_args(data, "unused", "--field-dim", "32",
                                                          "--lambda-flow", "0"))
-    _, runs = train.bench_setup(cfg, ["pi05", "full"], model_fields)
-    assert [(p.cfg.variant, p.cfg.fine_image_features, p.cfg.d_model) for p, _ in runs.values()] == \
-        [("pi05", False, train.TINY["d_model"]), ("full", False, train.TINY["d_model"])]
     seen = []
     monkeypatch.setattr(train, "train_step", lambda policy, opt, demos, cfg, weights, *a: seen.append(
-        (policy.cfg.fine_image_features, weights.flow)))
+        (policy.cfg.variant, policy.cfg.field_dim, policy.cfg.d_model, weights.flow)))
     train.bench(cfg, w, model_fields, ["pi05", "full"], steps=1)
-    assert seen == [(False, 0.0)] * 6                                    # 2 warm-up rounds + 1, two variants
+    d = train.TINY["d_model"]
+    assert seen == [("pi05", 32, d, 0.0), ("full", 32, d, 0.0)] * 3       # 2 warm-up rounds + 1, two variants
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -1672,7 +1602,8 @@ def test_bench_trains_with_the_model_flags_and_loss_weights_given(tiny_run, monk
     (["--episodes", "0"], "episodes must be >= 1"), (["--render-batch", "40"], "render_batch must be in 1..32"),
     (["--render-views", "3"], "render_views must be in 1..2"), (["--render-size", "30"], "render_size must divide"),
     (["--variant", "gd"], "variant must be one of pi05"), (["--lambda-rgb", "-1"], "lambda_rgb must be"),
-    (["--lr", "0"], "lr must be a finite number > 0"), (["--ema", "nan"], "ema must be in 0..1"), (["--n-state-tokens", "15"], "perfect square"),
+    (["--lr", "0"], "lr must be a finite number > 0"), (["--ema", "nan"], "ema must be in 0..1"),
+    (["--n-state-tokens", "15"], "perfect square"),
     (["--steps", "many"], "invalid int value")])
 def test_train_bad_numbers_are_refused_in_one_line(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
@@ -1705,10 +1636,11 @@ def test_run_label_names_what_a_run_changed_of_the_recipe():
         "full (render_views=2)"                                          # seed and folder are not the recipe
     pi05 = dataclasses.replace(cfg, variant="pi05")
     assert train.run_label(pi05, model.ModelConfig(variant="pi05", vocab=VOCAB), w) == "pi05"
-    pi05_cfg = model.ModelConfig(variant="pi05", vocab=VOCAB, detach_image_features=False, camera_frame_rays=True)
+    pi05_cfg = model.ModelConfig(variant="pi05", vocab=VOCAB, field_dim=32, n_pred_tokens=2, horizons=(2, 4))
     assert train.run_label(dataclasses.replace(pi05, render_batch=1), pi05_cfg, w) == "pi05"  # settings it never reads
-    tokens_cfg = model.ModelConfig(variant="tokens", vocab=VOCAB, camera_frame_rays=True)
-    assert train.run_label(dataclasses.replace(cfg, variant="tokens"), tokens_cfg, w) == "tokens (camera_frame_rays=True)"
+    tokens_cfg = model.ModelConfig(variant="tokens", vocab=VOCAB, field_dim=32, n_pred_tokens=2, horizons=(2, 4))
+    assert train.run_label(dataclasses.replace(cfg, variant="tokens"), tokens_cfg, w) == \
+        "tokens (n_pred_tokens=2, horizons=(2, 4))"
     ground = model.ModelConfig(variant="pi05", vocab=VOCAB, target_readout=True)
     assert train.run_label(dataclasses.replace(pi05, tasks=1), ground, dataclasses.replace(w, target=0.5)) == \
         "pi05 lambda_target=0.5 (target_readout=True, tasks=1)"
@@ -1748,65 +1680,6 @@ def test_a_multi_task_run_reads_its_targets_and_is_evaluated_on_its_tasks(tmp_pa
     assert all(f"| {' -> '.join(t)} | " in printed for t in sim.TASKS[:2])  # each task's outcome shares
 
 
-class HeadsFor:
-    """A stand-in policy for the swap test: its chunk heads for the object the words name (blind: always the red
-    cube), read from its own copy of the episode, plus a little of the flow noise."""
-
-    def __init__(self, tasks, blind=False):
-        self.cfg, self.blind = model.ModelConfig(image_size=64, chunk=4), blind
-        self.env, self.calls = sim.PickPlaceEnv(tasks=tasks), 0
-
-    def eval(self):
-        return self
-
-    def parameters(self):
-        return iter([torch.zeros(1)])
-
-    def sample_actions(self, batch, noise):
-        self.env.reset(seed=evaluate.VAL_SEED + self.calls)
-        self.calls += 1
-        out = noise * 0.001
-        for b, text in enumerate(batch["instruction"]):
-            obj = "red cube" if self.blind or "red" in text else "blue cylinder"
-            to = self.env.data.xpos[self.env.body[obj], :2] - batch["state"][b, :2].numpy()
-            out[b, :, :2] += torch.from_numpy(to) / 4
-        return out
-
-
-class ReadsOut(HeadsFor):
-    """A stand-in read-out: the named object's and plate's true positions, 3 cm and 4 cm off in x and y, on the
-    layouts readout_error resets (training demo seeds with the jittered camera, then validation seeds)."""
-
-    def __init__(self, tasks, episodes):
-        super().__init__(tasks)
-        train = sim.PickPlaceEnv(camera_jitter=True, tasks=tasks)
-        self.layouts = [(train, i) for i in range(episodes)]
-        self.layouts += [(self.env, evaluate.VAL_SEED + i) for i in range(episodes)]
-
-    def encode(self, batch):
-        env, seed = self.layouts[self.calls]
-        self.calls += 1
-        env.reset(seed=seed)
-        true = torch.from_numpy(env.data.xpos[[env.body[n] for n in env.task]]).float()
-        return model.Prefix(*[None] * 7, target=(true + torch.tensor([0.03, 0.04, 0.0]))[None])
-
-
-def test_readout_error_measures_the_named_positions_on_training_and_validation_layouts():
-    rows = evaluate.readout_error(ReadsOut(4, 3), 4, episodes=3)
-    assert [r["layouts"] for r in rows] == ["training (demo seeds)", "validation"]
-    assert all(abs(r["object xy error (cm)"] - 5) < 1e-3 and abs(r["plate xy error (cm)"] - 5) < 1e-3 for r in rows)
-
-
-def test_instruction_swap_tells_a_grounded_policy_from_a_word_blind_one():
-    grounded = evaluate.instruction_swap(HeadsFor(4), 4, episodes=6)
-    assert [r["instruction names"] for r in grounded] == [" -> ".join(t) for t in sim.TASKS]
-    assert all(r["points to the named object %"] == 100 for r in grounded)
-    assert all(r["moved by naming the other object (cm)"] > 5 * r["moved by the noise (cm)"] for r in grounded)
-    blind = evaluate.instruction_swap(HeadsFor(2, blind=True), 2, episodes=6)
-    assert blind[0]["points to the named object %"] == 100 and blind[1]["points to the named object %"] == 0
-    assert all(r["moved by naming the other object (cm)"] == 0 < r["moved by the noise (cm)"] for r in blind)
-
-
 def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run, short_episodes):
     """The same per-episode seeds, levels and flow noise whether episodes are stepped together or one by one: the
     untrained policy's actions differ with the noise, so where each episode's gripper ended tells them apart."""
@@ -1823,22 +1696,6 @@ def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run, short_episode
     assert np.abs(runs[0][0].final_state - runs[0][1].final_state).max() > 1e-3  # the episodes differ
 
 
-def test_nominal_camera_probe_tells_the_policy_the_unshifted_calibration(tiny_run, short_episodes):
-    _, out = tiny_run
-    policy = model.Policy.from_checkpoint(model.load_checkpoint(os.path.join(out, "ckpt.pt"))).deploy()
-    env = sim.PickPlaceEnv()
-    env.reset(seed=evaluate.VAL_SEED)
-    nominal = env.cameras()
-    seen, sample = [], policy.sample_actions
-    policy.sample_actions = lambda batch, noise: seen.append(batch["viewmat"][:, 0].clone()) or sample(batch, noise)
-    for flag in (True, False):
-        seen.clear()
-        evaluate.run_condition([env], policy, "camera", 1, evaluate.VAL_SEED + 4, [5], 2,
-                               nominal=(nominal[0][0], nominal[1][0]) if flag else None)
-        told = all(torch.allclose(v, torch.from_numpy(nominal[1][0])) for v in seen)
-        assert seen and told == flag                                     # level 5: the true camera moved
-
-
 def test_feature_change_is_zero_without_a_shift_and_positive_with_one(tiny_run):
     _, out = tiny_run
     policy = model.Policy.from_checkpoint(model.load_checkpoint(os.path.join(out, "ckpt.pt"))).deploy()
@@ -1846,33 +1703,20 @@ def test_feature_change_is_zero_without_a_shift_and_positive_with_one(tiny_run):
     assert set(change["standard"].values()) == {0.0}
     assert min(change["background"][k] for k in ("stem change", "backbone change", "path change (cm)")) > 0
     assert change["flow noise"]["path change (cm)"] > 0
-    # one layer: the world tokens' K/V are their inputs, which the rays of the shifted camera change, the
-    # background does not
-    world = "world-token path (cm)"
-    assert change["camera"][world] > 0 and change["background"][world] == 0
+    assert change["camera"]["path change (cm)"] > 0
 
 
 def test_visualize_and_probe_print_their_tables(tiny_run, tmp_path, monkeypatch, capsys):
     _, out = tiny_run
     monkeypatch.chdir(tmp_path)                                          # the held-out frames' cache: data/world_val
-    ckpt = os.path.join(out, "ckpt.pt")
-    assert evaluate.main(["--ckpt", ckpt, "--visualize"]) == 0 and evaluate.main(["--ckpt", ckpt, "--probe"]) == 0
+    ckpt, before = os.path.join(out, "ckpt.pt"), sorted(os.listdir(out))
+    assert evaluate.main(["--ckpt", ckpt, "--visualize", "--out", "vis"]) == 0
+    assert evaluate.main(["--ckpt", ckpt, "--probe"]) == 0
     text = capsys.readouterr().out
     assert "| current |" in text and "| future t+8 |" in text and "| background |" in text
-    assert os.path.getsize(os.path.join(out, "world.png")) > 1000
-
-
-def test_gradient_norms_show_which_term_reaches_which_part(tiny_run):
-    """The action loss never reaches the head, and no world term reaches the Action Expert."""
-    _, out = tiny_run
-    table = train.gradient_norms(os.path.join(out, "ckpt.pt"), batches=2).splitlines()
-    header = [c.strip() for c in table[0].strip("|").split("|")]
-    rows = {r.strip("|").split("|")[0].strip(): [float(c) for c in r.strip("|").split("|")[1:]] for r in table[2:]}
-    assert header[1:] == [g for g, _ in train.GROUPS] and {"act", "cur_rgb", "fut_flow"} <= set(rows)
-    col = {g: i for i, (g, _) in enumerate(train.GROUPS)}
-    assert rows["act"][col["head"]] == 0 and rows["act"][col["expert"]] > 0
-    assert all(v[col["expert"]] == 0 and v[col["head"]] > 0 for k, v in rows.items() if k != "act")
-    assert rows["cur_rgb"][col["stem"]] > 0                  # through the geometry, sg[f^img] notwithstanding
+    assert os.path.getsize(tmp_path / "vis" / "world.png") > 1000 and sorted(os.listdir(out)) == before
+    assert evaluate.main(["--ckpt", ckpt, "--visualize"]) == 0                # default: runs/<folder>/world
+    assert os.path.exists(tmp_path / "runs" / os.path.basename(out) / "world" / "world.png")
 
 
 @pytest.mark.parametrize("tasks, episodes", [(1, 5), (4, 15)])

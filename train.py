@@ -1,6 +1,6 @@
 """Train a GaussianDream++ policy: `python train.py` does the whole job on 2 CPU cores.
 
-The paper's protocol has two stages, and this one training loop (`train`) serves both:
+The paper's protocol has two stages, and one training loop (`train`) serves both:
 - stage 1, run once and shipped (`python train.py --make-base`, the BASE preset): the pi05 architecture trained
   from random weights on 800 pretraining demos, the stand-in for pi0.5's pretrained weights -> results/base/base.pt;
 - stage 2, the paper's training (`python train.py`): fine-tune that base on 50 demos a task. `full` adds the fresh
@@ -8,16 +8,15 @@ The paper's protocol has two stages, and this one training loop (`train`) serves
   (losses.py); `--variant pi05` fine-tunes the same base with L_act alone; every arm sees the same demos, steps,
   augmentation and seed, so two arms differ only in what the paper changes.
 
-A run 1. collects expert demos into data/ if they are missing (sim.collect), 2. loads the base (load_base),
-3. trains, rendering only a subset of the batch, the horizons and the views each step (the world terms stay exact,
-just subsampled), 4. checkpoints atomically to runs/<variant>/ckpt.pt (resume with --resume), 5. evaluates the
-deployed policy briefly and writes the decoded-world figure (evaluate.py).
+A run collects expert demos into data/ if they are missing (sim.collect), loads the base (load_base), trains
+(train_step renders a subset of the batch, the horizons and the views each step: the world terms stay exact, just
+subsampled), checkpoints atomically to runs/<variant>/ckpt.pt (--resume continues it), then evaluates the deployed
+policy briefly and writes the decoded-world figure (evaluate.after_training).
 
 Every field of TrainConfig, model.ModelConfig and losses.LossWeights (as --lambda-<term>) is a flag:
 
     python train.py --variant pi05 --out runs/pi05
     python train.py --lambda-rgb 0                # the no-rgb ablation
-    python train.py --from-scratch --tasks 1 --steps 6000 --lr 1e-3 --warmup 200   # one stage, no base
     python train.py --tiny                        # seconds: the smoke preset the tests use
     python train.py --bench                       # parameters and ms per training step of every variant
 """
@@ -37,7 +36,6 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
-from torch.profiler import ProfilerActivity, profile, record_function
 
 import evaluate
 import losses
@@ -47,7 +45,7 @@ import sim
 
 BASE_PATH = "results/base/base.pt"
 # SHA-256 of results/base/base.pt, as python train.py --make-base prints it; load_base refuses any other file
-BASE_SHA256 = "87a958f79740de5e5ae578ed83f986c5252d0b6bbf0bff8597f51fe25f74e1ad"
+BASE_SHA256 = "063ff82d2a866d546f8e3025dde2f5618e1a47588c656bb92faa3eb9c3cd15e1"
 AUGMENT = {"crop": 0.95, "rotate_deg": 5.0,                     # agentview only, openpi's crop-resize-rotate
            "brightness": 0.3, "contrast": 0.4, "saturation": 0.5}  # every view
 
@@ -113,45 +111,237 @@ NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "
               "base_sha256")
 HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "detach_image_features",
              "fine_image_features", "field_size", "field_dim", "depth_min", "depth_max", "scale_log_range")
-TOKENS_ONLY = ("camera_frame_rays", "world_reads_sg", "n_state_tokens", "n_pred_tokens", "horizons",
-               "fresh_lr_scale")
+TOKENS_ONLY = ("n_state_tokens", "n_pred_tokens", "horizons", "fresh_lr_scale")
+NEW_PARTS = ("world.", "head.")  # names of the parts a pi05 base lacks: the world tokens and the head
 
 
-def collect_demos(cfg, episodes=None, verbose=False):
-    """The run's demo files, collected if missing. The cache has one folder per camera setting and task set, so
-    runs that differ in them never share demos."""
+# ------------------------------------------------------------------ one optimiser step
+def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_size=None, world_rng=None):
+    """One optimiser step on a random batch drawn from `shard` (demo step indices, default all); the head decodes
+    and renders only the first render_batch samples. rng draws the batch and its augmentation, world_rng (default
+    rng) the rendered views and horizons, so arms with and without a head can draw the same batches. `policy` may
+    be wrapped in DistributedDataParallel."""
+    core = getattr(policy, "module", policy)                             # the Policy inside a DDP wrapper
+    shard = np.arange(demos.n) if shard is None else shard
+    idx = shard[rng.integers(0, len(shard), batch_size or cfg.batch_size)]
+    keep = cfg.render_batch if core.cfg.has_head else 0
+    # the first render_batch samples keep their geometry in every arm, so the arms' batches stay paired
+    batch = to_device(demos.policy_batch(idx, rng, cfg.augment, cfg.render_batch), device)
+    targets, world_index = {}, None
+    if core.cfg.has_head:
+        targets = to_device(demos.world_targets(idx[:keep], world_rng or rng, cfg, core.cfg.has_future), device)
+        world_index = torch.arange(keep, device=device)
+    targets["target"] = batch["target"]
+    out = policy(batch, world_index=world_index)
+    loss, terms = losses.total_loss(out, targets, weights)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    clip_gradients(core, cfg.grad_clip)
+    opt.step()
+    return loss.detach(), terms
+
+
+def clip_gradients(policy, max_norm):
+    """Clip the policy's and the training-only head's gradient norms each on its own. One global norm would let
+    the head's motion terms (lambda 10, large while the head is fresh) scale down the policy's step; the head's
+    gradient into the backbone counts with the policy."""
+    head = {id(p) for p in policy.head.parameters()} if policy.head is not None else set()
+    for group in ([p for p in policy.parameters() if id(p) not in head],
+                  [p for p in policy.parameters() if id(p) in head]):
+        if group:
+            torch.nn.utils.clip_grad_norm_(group, max_norm)
+
+
+# ------------------------------------------------------------------ the training loop
+def train(cfg, weights, model_fields=None, resume=False, base=None):
+    """Train one policy; returns (checkpoint path, trained policy). model_fields: ModelConfig fields to change.
+    Stage 2 (cfg.from_scratch False) starts from the base (load_base(cfg.base, ...) unless given), stage 1 and
+    --from-scratch from random weights. resume: continue <out>/ckpt.pt as it was configured (only steps and device
+    come from cfg). Under torchrun every rank trains on its own shard with batch_size / world_size samples; only
+    rank 0 logs and checkpoints."""
+    ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
+    prior = model.load_checkpoint(ckpt_path) if resume else None
+    if prior is not None:
+        cfg, weights = resumed_config(prior, cfg, ckpt_path)
+    rank, world, device = distributed(cfg)
+    torch.manual_seed(cfg.seed + 100_003 * rank)                         # initialisation; ranks draw apart
+    files = collect_demos(cfg, rank, world)
+    if prior is None and not cfg.from_scratch:
+        base = base or load_base(cfg.base, cfg.base_sha256)
+    mcfg = model_config(cfg, prior, base, files, model_fields or {})
+    demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
+    policy = model.Policy(mcfg)
+    if prior is None and base is not None:                               # the base's normalisation too
+        start = f"the base {cfg.base} ({len(load_base_weights(policy, base))} fresh tensors)"
+    else:                                                                # (a resumed run loads its own below)
+        start = "random weights"
+        policy.set_normalization(*demos.stats())
+    policy.to(device).train()                                            # before the optimiser holds its state
+    ema = model.Policy(mcfg)
+    opt = torch.optim.AdamW(param_groups(policy, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    streams, step = rng_streams(cfg, rank), 0
+    if prior is not None:
+        streams, step = restore(prior, policy, opt, cfg, rank, world, device, streams), prior["step"]
+        start = f"{ckpt_path} at step {step}"
+    net = wrap_ddp(policy) if world > 1 else policy                      # what train_step calls
+    ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())  # after DDP's broadcast
+    ema.to(device).eval().requires_grad_(False)
+    log = print if rank == 0 else (lambda *a, **k: None)
+    log(f"training {run_label(cfg, mcfg, weights)} on {device} x {world} from {start}: {demos.n} samples from "
+        f"{len(files)} demos, {policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
+    saved, t_log, t_start, start_step = step if prior is not None else None, time.time(), time.time(), step
+    while step < cfg.steps:
+        t0 = time.time()
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step, cfg, group["peak"])
+        try:
+            loss, terms = train_step(net, opt, demos, cfg, weights, streams["batch"], device,
+                                     np.arange(rank, demos.n, world), cfg.batch_size // world, streams["world"])
+        except FloatingPointError as e:
+            last = f"{ckpt_path} (step {saved})" if saved is not None else "none yet"
+            raise SystemExit(f"training stopped at step {step + 1}: {e}. Last good checkpoint: {last}") from e
+        update_ema(ema, policy, cfg.ema)
+        step += 1
+        if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps):
+            save_checkpoint(ckpt_path, **checkpoint(cfg, mcfg, weights, policy, ema, opt, step, streams, device))
+            saved = step
+        if time.time() - t_log >= cfg.log_every or step == cfg.steps:
+            eta = (time.time() - t_start) / (step - start_step) * (cfg.steps - step)
+            log(f"step {step:5d} | loss {loss.item():.4f} | " + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
+                + f" | {(time.time() - t0) * 1e3:.0f} ms/step | eta {eta / 60:.1f} min", flush=True)
+            t_log = time.time()
+    if world > 1:
+        dist.barrier()                                                   # rank 0's checkpoint is complete
+        dist.destroy_process_group()
+    return ckpt_path, policy
+
+
+def lr_at(step, cfg, peak):
+    """Linear warmup to `peak`, then cosine decay to a tenth of it."""
+    if step < cfg.warmup:
+        return peak * (step + 1) / cfg.warmup
+    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return peak * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+def param_groups(policy, cfg):
+    """Fine-tuning: the parts the base lacks (NEW_PARTS) learn at fresh_lr_scale x lr; from scratch one lr."""
+    params = dict(policy.named_parameters())
+    new = {k for k in params if not cfg.from_scratch and k.startswith(NEW_PARTS)}
+    return [{"params": [p for k, p in params.items() if k not in new], "peak": cfg.lr},
+            {"params": [p for k, p in params.items() if k in new], "peak": cfg.lr * cfg.fresh_lr_scale}]
+
+
+def update_ema(ema, policy, decay):
+    """The evaluation weights: an EMA of the policy's; the head is not deployed, so its copy is its latest."""
+    with torch.no_grad():
+        for (k, e), p in zip(ema.state_dict().items(), policy.state_dict().values()):
+            d = 0.0 if k.startswith("head.") else decay
+            e.copy_(e * d + p * (1 - d) if e.is_floating_point() else p)
+
+
+def rng_streams(cfg, rank):
+    """The run's random streams, apart so that arms with and without a head draw the same batches and flow noise:
+    "batch" (batches, augmentation), "world" (the head's rendered views and horizons) and torch's global stream
+    (flow noise and times), seeded here, after the initialisation, so the fresh parameters' draws do not move it."""
+    torch.manual_seed(int(np.random.SeedSequence([cfg.seed, rank, 2]).generate_state(1)[0]))
+    return {"batch": np.random.default_rng([cfg.seed, rank, 0]), "world": np.random.default_rng([cfg.seed, rank, 1])}
+
+
+def checkpoint(cfg, mcfg, weights, policy, ema, opt, step, streams, device):
+    """The checkpoint dict: everything that rebuilds the run (model.Policy.from_checkpoint) or continues it
+    bit-exactly (--resume: the optimiser and every random stream)."""
+    return {"model_config": asdict(mcfg), "train_config": asdict(cfg), "loss_weights": asdict(weights),
+            "run": run_label(cfg, mcfg, weights), "model": policy.state_dict(), "ema": ema.state_dict(),
+            "optimizer": opt.state_dict(), "step": step,
+            "rng": {"numpy": streams["batch"].bit_generator.state, "world": streams["world"].bit_generator.state,
+                    "torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None}}
+
+
+def resumed_config(prior, cfg, ckpt_path):
+    """The TrainConfig and LossWeights a checkpoint was trained with; only steps and device come from cfg."""
+    if set(prior["train_config"]) != {f.name for f in fields(TrainConfig)}:
+        raise ValueError(f"{ckpt_path} was trained by other code (its training settings differ from "
+                         f"TrainConfig's fields); retrain without --resume")
+    cfg = replace(TrainConfig(**prior["train_config"]), steps=cfg.steps, device=cfg.device)
+    return cfg, losses.LossWeights(**prior["loss_weights"])
+
+
+def restore(prior, policy, opt, cfg, rank, world, device, streams):
+    """Load a checkpoint's weights and optimiser state; returns the random streams to continue with. One process
+    replays its saved streams, so the run goes on as if unbroken; under DDP only rank 0's were saved, so each rank
+    starts fresh ones (not a replay of step 0's batches)."""
+    policy.load_state_dict(prior["model"])
+    opt.load_state_dict(prior["optimizer"])
+    if world > 1:
+        streams = {"batch": np.random.default_rng([cfg.seed, rank, 0, prior["step"]]),
+                   "world": np.random.default_rng([cfg.seed, rank, 1, prior["step"]])}
+        torch.manual_seed(int(streams["batch"].integers(2 ** 62)))
+        return streams
+    streams["batch"].bit_generator.state = prior["rng"]["numpy"]
+    streams["world"].bit_generator.state = prior["rng"]["world"]
+    torch.set_rng_state(prior["rng"]["torch"])
+    if device.type == "cuda" and prior["rng"]["cuda"] is not None:
+        torch.cuda.set_rng_state_all(prior["rng"]["cuda"])
+    return streams
+
+
+def distributed(cfg):
+    """Under torchrun (RANK, WORLD_SIZE, LOCAL_RANK in the environment) join the process group, as nanoGPT does:
+    gloo on CPU, nccl on CUDA, one GPU per local rank. Returns (rank, world size, device)."""
+    device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if cfg.batch_size % world or cfg.render_batch > cfg.batch_size // world:
+        raise ValueError(f"batch_size {cfg.batch_size} must split evenly over the {world} processes, each with at "
+                         f"least render_batch {cfg.render_batch} samples")
+    if world == 1:
+        return 0, 1, device
+    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    if device.type == "cuda":
+        if local >= torch.cuda.device_count():
+            raise RuntimeError(f"LOCAL_RANK {local} but only {torch.cuda.device_count()} GPUs; use "
+                               f"--nproc_per_node <= {torch.cuda.device_count()} or --device cpu")
+        device = torch.device("cuda", local)
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=rank, world_size=world)
+    return rank, world, device
+
+
+def wrap_ddp(policy):
+    """DDP broadcasts rank 0's weights, then averages gradients every step. Unused parameters are allowed: a step
+    whose sampled horizons all fall past the episode's end leaves part of the head without a gradient. A rank
+    that stops (a non-finite loss) makes torchrun stop the others."""
+    return torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
+
+
+# ------------------------------------------------------------------ data: demos, batches, world targets
+def collect_demos(cfg, rank=0, world=1, episodes=None):
+    """The run's demo files, collected if missing (rank 0 first: one writer for the cache). The cache has one
+    folder per camera setting and task set, so runs that differ in them never share demos."""
     out_dir = cfg.data_dir or ("data/demos" + ("" if cfg.camera_jitter else "_fixed")
                                + ("" if cfg.tasks == 1 else f"_{cfg.tasks}tasks"))
-    return sim.collect(episodes or cfg.episodes, seed=cfg.data_seed, out_dir=out_dir,
-                       camera_jitter=cfg.camera_jitter, tasks=cfg.tasks, verbose=verbose)
+    collect = lambda: sim.collect(episodes or cfg.episodes, seed=cfg.data_seed, out_dir=out_dir,  # noqa: E731
+                                  camera_jitter=cfg.camera_jitter, tasks=cfg.tasks, verbose=rank == 0)
+    files = collect() if rank == 0 else None
+    if world > 1:
+        dist.barrier()
+    return files if rank == 0 else collect()
 
 
-def check_together(cfg, mcfg):
-    """What TrainConfig cannot check alone: the views, rendered horizons and size must exist in model and scene."""
-    if mcfg.n_views != len(sim.VIEWS):
-        raise ValueError(f"n_views must be {len(sim.VIEWS)} (the scene's views {', '.join(sim.VIEWS)}), got {mcfg.n_views}")
-    if cfg.render_views > mcfg.n_views:
-        raise ValueError(f"render_views must be in 1..{mcfg.n_views} (the views), got {cfg.render_views}")
-    if cfg.render_horizons > mcfg.n_pred_tokens:
-        raise ValueError(f"render_horizons must be in 1..{mcfg.n_pred_tokens} (the horizons), "
-                         f"got {cfg.render_horizons}")
-    if mcfg.image_size % cfg.render_size:
-        raise ValueError(f"render_size must divide image_size {mcfg.image_size}, got {cfg.render_size}")
-
-
-def run_label(cfg, mcfg, weights):
-    """The variant plus what the run changed of the default recipe, e.g. "full no-rgb" or "full (render_views=2)";
-    evaluation reports are grouped by it."""
-    w0, off = losses.LossWeights(), []
-    for name, value in asdict(weights).items():
-        if value != getattr(w0, name) and (mcfg.target_readout if name == "target" else mcfg.has_head):
-            off.append(f"no-{name}" if value == 0 else f"lambda_{name}={value}")
-    unused = {*NOT_RECIPE, "vocab", "variant", *(() if mcfg.has_head else HEAD_ONLY),
-              *(() if mcfg.has_world_tokens else TOKENS_ONLY)}                # settings this variant never reads
-    m0, t0 = asdict(model.ModelConfig(variant=mcfg.variant)), asdict(TrainConfig())
-    more = [f"{k}={v}" for k, v in [*asdict(mcfg).items(), *asdict(cfg).items()]
-            if k not in unused and v != {**m0, **t0}[k]]
-    return " ".join([cfg.variant, *off]) + (f" ({', '.join(more)})" if more else "")
+def model_config(cfg, prior, base, files, model_fields):
+    """The run's ModelConfig: a resumed checkpoint's; fine-tuning, the base's architecture with this variant's new
+    parts (fine_tune_config); from scratch, model_fields with the vocabulary of the demos' instructions."""
+    if prior is not None:
+        mcfg = model.ModelConfig(**prior["model_config"])
+    elif base is not None:
+        mcfg = fine_tune_config(base, cfg.variant, model_fields)
+    else:
+        vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
+        mcfg = model.ModelConfig(**{**model_fields, "variant": cfg.variant, "vocab": vocab})
+    check_together(cfg, mcfg)
+    return mcfg
 
 
 class Demos:
@@ -226,143 +416,6 @@ class Demos:
         return targets
 
 
-def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_size=None, world_rng=None):
-    """One optimiser step on a random batch drawn from `shard` (demo step indices, default all); the head decodes
-    and renders only the first render_batch samples. rng draws the batch and its augmentation, world_rng (default
-    rng) the rendered views and horizons, so arms with and without a head can draw the same batches. `policy` may
-    be wrapped in DistributedDataParallel."""
-    core = getattr(policy, "module", policy)                             # the Policy inside a DDP wrapper
-    shard = np.arange(demos.n) if shard is None else shard
-    idx = shard[rng.integers(0, len(shard), batch_size or cfg.batch_size)]
-    keep = cfg.render_batch if core.cfg.has_head else 0
-    with record_function("data"):  # the first render_batch samples keep their geometry in every arm (pairing)
-        batch = to_device(demos.policy_batch(idx, rng, cfg.augment, cfg.render_batch), device)
-        targets, world_index = {}, None
-        if core.cfg.has_head:
-            targets = to_device(demos.world_targets(idx[:keep], world_rng or rng, cfg, core.cfg.has_future),
-                                device)
-            world_index = torch.arange(keep, device=device)
-        targets["target"] = batch["target"]
-    out = policy(batch, world_index=world_index)
-    with record_function("losses"):
-        loss, terms = losses.total_loss(out, targets, weights)
-    with record_function("backward"):
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-    with record_function("optimizer"):
-        clip_gradients(core, cfg.grad_clip)
-        opt.step()
-    return loss.detach(), terms
-
-
-def clip_gradients(policy, max_norm):
-    """Clip the policy's and the training-only head's gradient norms each on its own. One global norm would let
-    the head's motion terms (lambda 10, large while the head is fresh) scale down the policy's step; the head's
-    gradient into the backbone counts with the policy."""
-    head = {id(p) for p in policy.head.parameters()} if policy.head is not None else set()
-    for group in ([p for p in policy.parameters() if id(p) not in head],
-                  [p for p in policy.parameters() if id(p) in head]):
-        if group:
-            torch.nn.utils.clip_grad_norm_(group, max_norm)
-
-
-def bench_setup(cfg, variants, model_fields):
-    """Up to 40 cached demos and, per variant, a fresh policy (model_fields: ModelConfig fields to change) with its
-    optimiser (for --bench and --profile)."""
-    files = collect_demos(cfg, min(cfg.episodes, 40))
-    vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
-    cfgs = {v: model.ModelConfig(**{**model_fields, "variant": v, "vocab": vocab}) for v in variants}
-    demos = Demos(files, cfgs[variants[0]].chunk, cfgs[variants[0]].horizons, cfgs[variants[0]].field_size)
-    runs = {}
-    for v, mcfg in cfgs.items():
-        policy = model.Policy(mcfg)
-        policy.set_normalization(*demos.stats())
-        runs[v] = (policy, torch.optim.AdamW(policy.parameters(), lr=cfg.lr))
-    return demos, runs
-
-
-def bench(cfg, weights, model_fields, variants, steps=20):
-    """Parameters and median training-step time of each variant at the same batch size, interleaved in one run
-    (the machine may be shared: compare the ratios)."""
-    demos, runs = bench_setup(cfg, variants, model_fields)
-    rng, times = np.random.default_rng(0), {v: [] for v in variants}
-    for i in range(steps + 2):                                           # 2 warm-up rounds
-        for v in variants:
-            t0 = time.perf_counter()
-            train_step(*runs[v], demos, cfg, weights, rng, torch.device("cpu"))
-            if i >= 2:
-                times[v].append(time.perf_counter() - t0)
-    base = np.median(times[variants[0]])
-    print(f"| variant | parameters (M) | ms / training step (batch {cfg.batch_size}, median of {steps}) "
-          f"| ratio to {variants[0]} |\n|---|---|---|---|")
-    for v in variants:
-        print(f"| {v} | {runs[v][0].param_counts()['total'] / 1e6:.3f} | {np.median(times[v]) * 1e3:.0f} "
-              f"| {np.median(times[v]) / base:.2f} |")
-
-
-GROUPS = (("stem", "backbone.stem"), ("backbone", "backbone."), ("world tokens", "world."), ("expert", "expert."),
-          ("head", "head."), ("target head", "target_head."))           # first matching prefix wins
-
-
-def gradient_norms(ckpt_path, batches=20):
-    """Where each weighted term of the loss pushes: the norm of its gradient in each parameter group (GROUPS) of
-    the checkpoint's training weights, averaged over `batches` training batches, as a markdown table. The
-    policy's groups share one clip norm (clip_gradients), so a world term larger there than L_act shrinks the
-    action step."""
-    ckpt = model.load_checkpoint(ckpt_path)
-    cfg, weights = TrainConfig(**ckpt["train_config"]), losses.LossWeights(**ckpt["loss_weights"])
-    policy = model.Policy.from_checkpoint(ckpt, weights="model").train()
-    files = collect_demos(cfg)
-    demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
-    named = list(policy.named_parameters())
-    group = [next(g for g, prefix in GROUPS if n.startswith(prefix)) for n, _ in named]
-    rng, norms = np.random.default_rng(0), {}
-    keep = cfg.render_batch if policy.cfg.has_head else 0
-    for _ in range(batches):
-        idx = rng.integers(0, demos.n, cfg.batch_size)
-        batch = demos.policy_batch(idx, rng, cfg.augment, cfg.render_batch)
-        out = policy(batch, world_index=torch.arange(keep) if keep else None)
-        terms = {"act": losses.action_loss(out)}
-        if out["target"] is not None:
-            terms["target"] = weights.target * losses.target_loss(out, batch["target"])
-        if keep:
-            targets = demos.world_targets(idx[:keep], rng, cfg, policy.cfg.has_future)
-            _, cur, _ = losses.current_loss(out["world"], targets["cur"], weights)
-            terms.update({f"cur_{k}": weights.cur * getattr(weights, k) * v for k, v in cur.items()})
-            if policy.cfg.has_future:
-                _, fut, _ = losses.future_loss(out["world"]["future"], targets["fut"], weights)
-                terms.update({f"fut_{k}": weights.fut * getattr(weights, k) * v for k, v in fut.items()})
-        for name, term in terms.items():
-            grads = torch.autograd.grad(term, [p for _, p in named], retain_graph=True, allow_unused=True)
-            sq = {g: 0.0 for g, _ in GROUPS}
-            for g, grad in zip(group, grads):
-                sq[g] += 0.0 if grad is None else float(grad.pow(2).sum())
-            for g in sq:
-                norms.setdefault(name, {}).setdefault(g, []).append(math.sqrt(sq[g]))
-    return evaluate.markdown([{"term (weighted)": name, **{g: float(np.mean(per[g])) for g, _ in GROUPS}}
-                              for name, per in norms.items()])
-
-
-def profile_step(cfg, weights, model_fields, steps=5):
-    """Where one training step's time goes: torch.profiler over `steps` steps (after 2 warm-up steps), summed
-    by the labels train_step, Policy.forward and losses.render put on each part."""
-    variant = cfg.variant
-    demos, runs = bench_setup(cfg, [variant], model_fields)
-    (policy, opt), rng = runs[variant], np.random.default_rng(0)
-    run = lambda: train_step(policy, opt, demos, cfg, weights, rng, torch.device("cpu"))  # noqa: E731
-    run(), run()
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            run()
-        total = (time.perf_counter() - t0) / steps * 1e3
-    ms = {e.key: e.cpu_time_total / 1e3 / steps for e in prof.key_averages()}
-    parts = ["data", "backbone", "expert", "head", "rasterizer", "losses", "backward", "optimizer"]
-    print(f"| {variant} step, batch {cfg.batch_size} | ms | share of the {total:.0f} ms step |\n|---|---|---|")
-    for k in parts:  # rasterizer (forward) is inside losses; its backward is inside backward
-        print(f"| {k} | {ms.get(k, 0):.0f} | {ms.get(k, 0) / total:.0%} |")
-
-
 def augment_images(rgb, K, viewmat, rng, plain=0):
     """openpi's preprocess_observation(train=True), drawn per image: the agentview (view 0) is cropped to 95% at
     a random place, resized back and rotated by up to +-5 degrees about its centre; every view gets a colour
@@ -418,8 +471,8 @@ def save_checkpoint(path, **ckpt):
     os.replace(tmp, path)
 
 
+# ------------------------------------------------------------------ the base (stage 1) and the files a run writes
 REMAKE_BASE = "python train.py --make-base"
-NEW_PARTS = ("world.", "head.")  # names of the parts a pi05 base lacks: the world tokens and the head
 
 
 def load_base(path, sha256):
@@ -485,154 +538,60 @@ def write_policy(ckpt_path, path, **more):
         return hashlib.sha256(f.read()).hexdigest()
 
 
-def lr_at(step, cfg, peak):
-    if step < cfg.warmup:
-        return peak * (step + 1) / cfg.warmup
-    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
-    return peak * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+def check_together(cfg, mcfg):
+    """What TrainConfig cannot check alone: the views, rendered horizons and size must exist in model and scene."""
+    if mcfg.n_views != len(sim.VIEWS):
+        raise ValueError(f"n_views must be {len(sim.VIEWS)} (the scene's views {', '.join(sim.VIEWS)}), "
+                         f"got {mcfg.n_views}")
+    if cfg.render_views > mcfg.n_views:
+        raise ValueError(f"render_views must be in 1..{mcfg.n_views} (the views), got {cfg.render_views}")
+    if cfg.render_horizons > mcfg.n_pred_tokens:
+        raise ValueError(f"render_horizons must be in 1..{mcfg.n_pred_tokens} (the horizons), "
+                         f"got {cfg.render_horizons}")
+    if mcfg.image_size % cfg.render_size:
+        raise ValueError(f"render_size must divide image_size {mcfg.image_size}, got {cfg.render_size}")
 
 
-def distributed(device):
-    """Under torchrun (RANK, WORLD_SIZE, LOCAL_RANK in the environment) join the process group, as nanoGPT does:
-    gloo on CPU, nccl on CUDA, one GPU per local rank. Returns (rank, world size, device)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world == 1:
-        return 0, 1, device
-    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
-    if device.type == "cuda":
-        if local >= torch.cuda.device_count():
-            raise RuntimeError(f"LOCAL_RANK {local} but only {torch.cuda.device_count()} GPUs; use "
-                               f"--nproc_per_node <= {torch.cuda.device_count()} or --device cpu")
-        device = torch.device("cuda", local)
-        torch.cuda.set_device(device)
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=rank, world_size=world)
-    return rank, world, device
+def run_label(cfg, mcfg, weights):
+    """The variant plus what the run changed of the default recipe, e.g. "full no-rgb" or "full (render_views=2)";
+    evaluation reports are grouped by it."""
+    w0, off = losses.LossWeights(), []
+    for name, value in asdict(weights).items():
+        if value != getattr(w0, name) and (mcfg.target_readout if name == "target" else mcfg.has_head):
+            off.append(f"no-{name}" if value == 0 else f"lambda_{name}={value}")
+    unused = {*NOT_RECIPE, "vocab", "variant", *(() if mcfg.has_head else HEAD_ONLY),
+              *(() if mcfg.has_world_tokens else TOKENS_ONLY)}                # settings this variant never reads
+    m0, t0 = asdict(model.ModelConfig(variant=mcfg.variant)), asdict(TrainConfig())
+    more = [f"{k}={v}" for k, v in [*asdict(mcfg).items(), *asdict(cfg).items()]
+            if k not in unused and v != {**m0, **t0}[k]]
+    return " ".join([cfg.variant, *off]) + (f" ({', '.join(more)})" if more else "")
 
 
-def train(cfg, weights, model_fields=None, resume=False, base=None):
-    """Train one policy; returns (checkpoint path, trained policy). model_fields: ModelConfig fields to change.
-    Stage 2 (cfg.from_scratch False) starts from the base (load_base(cfg.base, ...) unless given), stage 1 and
-    --from-scratch from random weights. resume: continue <out>/ckpt.pt as it was configured (only steps and device
-    come from cfg). Under torchrun every rank trains on its own shard with batch_size / world_size samples; only
-    rank 0 logs and checkpoints."""
-    ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
-    prior = model.load_checkpoint(ckpt_path) if resume else None
-    if prior is not None:
-        if set(prior["train_config"]) != {f.name for f in fields(TrainConfig)}:
-            raise ValueError(f"{ckpt_path} was trained by other code (its training settings differ from "
-                             f"TrainConfig's fields); retrain without --resume")
-        cfg = replace(TrainConfig(**prior["train_config"]), steps=cfg.steps, device=cfg.device)
-        weights = losses.LossWeights(**prior["loss_weights"])
-    rank, world, device = distributed(torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")))
-    if cfg.batch_size % world or cfg.render_batch > cfg.batch_size // world:
-        raise ValueError(f"batch_size {cfg.batch_size} must split evenly over the {world} processes, each with at "
-                         f"least render_batch {cfg.render_batch} samples")
-    torch.manual_seed(cfg.seed + 100_003 * rank)                         # ranks draw different flow noise
-    rng = np.random.default_rng([cfg.seed, rank, 0])                    # and different batches
-    world_rng = np.random.default_rng([cfg.seed, rank, 1])              # the head's draws: apart, see train_step
-    collect = lambda: collect_demos(cfg, verbose=rank == 0)  # noqa: E731
-    if rank == 0:                                                        # one writer for the demo cache
-        files = collect()
-    if world > 1:
-        dist.barrier()
-    if rank > 0:
-        files = collect()
-    if prior is not None:
-        mcfg = model.ModelConfig(**prior["model_config"])
-    elif cfg.from_scratch:
-        vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
-        mcfg = model.ModelConfig(**{**(model_fields or {}), "variant": cfg.variant, "vocab": vocab})
-    else:
-        base = base or load_base(cfg.base, cfg.base_sha256)
-        mcfg = fine_tune_config(base, cfg.variant, model_fields or {})
-    check_together(cfg, mcfg)
-    demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
-    shard = np.arange(rank, demos.n, world)                              # this rank's demo steps
-    policy = model.Policy(mcfg)
-    fresh = ()
-    if prior is None and not cfg.from_scratch:                           # the base's normalisation too
-        fresh = load_base_weights(policy, base)
-    elif prior is None:
+def bench(cfg, weights, model_fields, variants, steps=20):
+    """Parameters and median training-step time of each variant (a fresh policy, model_fields changed) at the same
+    batch size on up to 40 cached demos, interleaved in one run (the machine may be shared: compare the ratios)."""
+    files = collect_demos(cfg, episodes=min(cfg.episodes, 40))
+    vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
+    runs = {}
+    for v in variants:
+        policy = model.Policy(model.ModelConfig(**{**model_fields, "variant": v, "vocab": vocab}))
+        runs[v] = (policy, torch.optim.AdamW(policy.parameters(), lr=cfg.lr))
+    demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
+    for policy, _ in runs.values():
         policy.set_normalization(*demos.stats())
-    policy.to(device).train()                                            # before the optimiser holds its state
-    ema = model.Policy(mcfg)
-    params = dict(policy.named_parameters())                             # fine-tuning: the parts the base lacks
-    new = {k for k in params if not cfg.from_scratch and k.startswith(NEW_PARTS)}  # learn faster
-    groups = [{"params": [p for k, p in params.items() if k not in new], "peak": cfg.lr},
-              {"params": [p for k, p in params.items() if k in new], "peak": cfg.lr * cfg.fresh_lr_scale}]
-    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step = 0
-    # Flow noise and times from their own stream: the same in every arm of a seed, whatever its fresh parameters
-    # drew at initialisation.
-    torch.manual_seed(int(np.random.SeedSequence([cfg.seed, rank, 2]).generate_state(1)[0]))
-    start = "random weights" if cfg.from_scratch else f"the base {cfg.base} ({len(fresh)} fresh tensors)"
-    if prior is not None:
-        policy.load_state_dict(prior["model"])
-        opt.load_state_dict(prior["optimizer"])
-        step = prior["step"]
-        if world == 1:                                                   # the same batches as an unbroken run
-            rng.bit_generator.state = prior["rng"]["numpy"]
-            world_rng.bit_generator.state = prior["rng"]["world"]
-            torch.set_rng_state(prior["rng"]["torch"])
-            if device.type == "cuda" and prior["rng"]["cuda"] is not None:
-                torch.cuda.set_rng_state_all(prior["rng"]["cuda"])
-        else:  # only rank 0's streams were saved: each rank starts a fresh one, not a replay of step 0's batches
-            rng = np.random.default_rng([cfg.seed, rank, 0, step])
-            world_rng = np.random.default_rng([cfg.seed, rank, 1, step])
-            torch.manual_seed(int(rng.integers(2 ** 62)))
-        start = f"{ckpt_path} at step {step}"
-    net = policy                                                         # what train_step calls
-    if world > 1:
-        # DDP broadcasts rank 0's weights, then averages gradients every step. Unused parameters are allowed: a
-        # step whose sampled horizons all fall past the episode's end leaves part of the head without a gradient.
-        # A rank that stops (a non-finite loss) makes torchrun stop the others.
-        net = torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
-    ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())  # after the broadcast
-    ema.to(device).eval().requires_grad_(False)
-
-    saved = {"step": prior["step"] if prior is not None else None}
-
-    def checkpoint():
-        saved["step"] = step
-        save_checkpoint(ckpt_path, model_config=asdict(mcfg), train_config=asdict(cfg), loss_weights=asdict(weights),
-                        run=run_label(cfg, mcfg, weights), model=policy.state_dict(), ema=ema.state_dict(),
-                        optimizer=opt.state_dict(), step=step,
-                        rng={"numpy": rng.bit_generator.state, "world": world_rng.bit_generator.state,
-                             "torch": torch.get_rng_state(),
-                             "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None})
-
-    log = print if rank == 0 else (lambda *a, **k: None)
-    log(f"training {run_label(cfg, mcfg, weights)} on {device} x {world} from {start}: {demos.n} samples from "
-        f"{len(files)} demos, {policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
-    t_log, t_start, start_step = time.time(), time.time(), step
-    while step < cfg.steps:
-        t0 = time.time()
-        for group in opt.param_groups:
-            group["lr"] = lr_at(step, cfg, group["peak"])
-        try:
-            loss, terms = train_step(net, opt, demos, cfg, weights, rng, device, shard, cfg.batch_size // world,
-                                     world_rng)
-        except FloatingPointError as e:
-            last = f"{ckpt_path} (step {saved['step']})" if saved["step"] is not None else "none yet"
-            raise SystemExit(f"training stopped at step {step + 1}: {e}. Last good checkpoint: {last}") from e
-        with torch.no_grad():
-            for (k, e), p in zip(ema.state_dict().items(), policy.state_dict().values()):
-                decay = 0.0 if k.startswith("head.") else cfg.ema  # the head is not deployed: not averaged
-                e.copy_(e * decay + p * (1 - decay) if e.is_floating_point() else p)
-        step += 1
-        if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps):
-            checkpoint()
-        if time.time() - t_log >= cfg.log_every or step == cfg.steps:
-            ms = (time.time() - t0) * 1e3
-            eta = (time.time() - t_start) / (step - start_step) * (cfg.steps - step)
-            log(f"step {step:5d} | loss {loss.item():.4f} | " + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
-                + f" | {ms:.0f} ms/step | eta {eta / 60:.1f} min", flush=True)
-            t_log = time.time()
-    if world > 1:
-        dist.barrier()                                                   # rank 0's checkpoint is complete
-        dist.destroy_process_group()
-    return ckpt_path, policy
+    rng, times = np.random.default_rng(0), {v: [] for v in variants}
+    for i in range(steps + 2):                                           # 2 warm-up rounds
+        for v in variants:
+            t0 = time.perf_counter()
+            train_step(*runs[v], demos, cfg, weights, rng, torch.device("cpu"))
+            if i >= 2:
+                times[v].append(time.perf_counter() - t0)
+    base = np.median(times[variants[0]])
+    print(f"| variant | parameters (M) | ms / training step (batch {cfg.batch_size}, median of {steps}) "
+          f"| ratio to {variants[0]} |\n|---|---|---|---|")
+    for v in variants:
+        print(f"| {v} | {runs[v][0].param_counts()['total'] / 1e6:.3f} | {np.median(times[v]) * 1e3:.0f} "
+              f"| {np.median(times[v]) / base:.2f} |")
 
 
 # ------------------------------------------------------------------ command line: one flag per dataclass field
@@ -672,8 +631,6 @@ def parse_args(argv=None):
         f"{k}={v}" for k, v in TINY.items()) + " (flags given still win)")
     p.add_argument("--resume", action="store_true", help="continue <out>/ckpt.pt as it was configured")
     p.add_argument("--bench", action="store_true", help="parameters and ms per training step of every variant")
-    p.add_argument("--profile", action="store_true", help="where one training step of --variant spends its time")
-    p.add_argument("--grad-norms", action="store_true", help="per-term gradient norms of <out>/ckpt.pt, by group")
     args = vars(p.parse_args(argv))
     args = {k: tuple(v) if isinstance(v, list) else v for k, v in args.items()}  # tuple fields (nargs="+")
     given = {**(BASE if args["make_base"] else {}), **(TINY if args["tiny"] else {}), **args}
@@ -693,12 +650,6 @@ def main(argv=None):
     torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
     if args["bench"]:
         bench(cfg, weights, model_fields, model.VARIANTS)
-        return
-    if args["profile"]:
-        profile_step(cfg, weights, model_fields)
-        return
-    if args["grad_norms"]:
-        print(gradient_norms(os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")))
         return
     base = None
     if not (cfg.from_scratch or args["resume"]):                         # refused before any demo is collected
