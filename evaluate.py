@@ -29,11 +29,13 @@ import torch
 import losses
 import model
 import sim
+import splat
 
 EVAL_SEED = 1_000_000  # test seeds, for final tables; every recipe and calibration choice uses VAL_SEED
 VAL_SEED = 2_000_000
 LEVELS = (1, 2, 3, 4, 5)
 DEFAULT_CKPT = "runs/full/ckpt.pt"  # python train.py writes it
+SHIPPED_CKPT = "results/main/full_s0/policy.pt"  # what the default evaluates right after cloning
 EXEC_STEPS = 2  # actions run per chunk: standard success on validation seeds with benchmark v1 was 29, 28, 26 and
 # 15 of 30 for 1, 2, 4, 8; 2 is within noise of 1 at half the inference
 
@@ -298,10 +300,10 @@ def draw_chart(path, cell, variants, shifts):
         raise RuntimeError(f"OpenCV could not write the chart {path}")
 
 
-def world_figure(policy, path, seed=VAL_SEED, t=20):
+def world_figure(policy, out_dir, seed=VAL_SEED, t=20):
     """The paper's qualitative figure: ground truth, Current Reconstruction and Future Prediction, RGB and depth,
-    both views, at step t of an expert episode of a validation seed; written as a PNG. policy: with its head."""
-    import cv2
+    both views, at step t of an expert episode of a validation seed, written as out_dir/world.png; the decoded
+    Gaussians of that frame go beside it as .ply (export_world). policy: with its head. Returns the PNG's path."""
     if policy.head is None:
         raise ValueError(f"variant {policy.cfg.variant!r} has no World Representation Head to visualise")
     cfg, env = policy.cfg, sim.PickPlaceEnv(image_size=policy.cfg.image_size)
@@ -321,29 +323,51 @@ def world_figure(policy, path, seed=VAL_SEED, t=20):
             future = {k: world["future"][k][:, slot] for k in losses.GAUSS}
             columns += [(f"ground truth t+{h}", frames[t + h]), (f"future pred. t+{h}", losses.render(
                 losses.per_view(future, cfg.n_views), cams(frames[t + h])))]
+    os.makedirs(out_dir, exist_ok=True)
+    export_world(world, cfg, batch["viewmat"][0, 0], out_dir)
+    path = os.path.join(out_dir, "world.png")
     gt = frames[t]["depth"][frames[t]["valid"]]
-    lo, hi = float(gt.min()), float(gt.max())
-    tiles = []
-    for name, im in columns:
-        if isinstance(im, dict):                                         # an observation: the ground truth
-            rgb, depth, valid = im["rgb"], im["depth"], im["valid"]
-        else:                                                            # a render: (rgb, depth, alpha)
-            rgb = (im[0].permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).astype(np.uint8)
-            depth, valid = im[1][:, 0].numpy(), im[2][:, 0].numpy() > 0.5
-        rows = []
-        for v in range(cfg.n_views):
-            d = ((depth[v] - lo) / max(hi - lo, 1e-6)).clip(0, 1)
-            dimg = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
-            dimg[~valid[v]] = 0
-            rows += [np.ascontiguousarray(rgb[v][..., ::-1]), dimg]
-        col = cv2.resize(np.concatenate(rows, 0), None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
-        label = np.full((24, col.shape[1], 3), 255, np.uint8)
-        cv2.putText(label, name, (4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-        tiles.append(np.concatenate([label, col], 0))
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    if not cv2.imwrite(path, np.concatenate(tiles, 1)):
+    import cv2
+    if not cv2.imwrite(path, np.concatenate([figure_column(name, im, float(gt.min()), float(gt.max()))
+                                             for name, im in columns], 1)):
         raise RuntimeError(f"OpenCV could not write the figure {path}")
     return path
+
+
+def figure_column(name, im, lo, hi):
+    """One labelled column of the figure: RGB over depth (viridis between lo and hi metres, black where
+    invalid) for each view; im is an observation (the ground truth) or a render (rgb, depth, alpha)."""
+    import cv2
+    if isinstance(im, dict):
+        rgb, depth, valid = im["rgb"], im["depth"], im["valid"]
+    else:
+        rgb = (im[0].permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).astype(np.uint8)
+        depth, valid = im[1][:, 0].numpy(), im[2][:, 0].numpy() > 0.5
+    rows = []
+    for v in range(len(rgb)):
+        d = ((depth[v] - lo) / max(hi - lo, 1e-6)).clip(0, 1)
+        dimg = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+        dimg[~valid[v]] = 0
+        rows += [np.ascontiguousarray(rgb[v][..., ::-1]), dimg]
+    col = cv2.resize(np.concatenate(rows, 0), None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+    label = np.full((24, col.shape[1], 3), 255, np.uint8)
+    cv2.putText(label, name, (4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    return np.concatenate([label, col], 0)
+
+
+def export_world(world, cfg, viewmat, out_dir):
+    """The decoded worlds of one frame as INRIA .ply files (splat.write_ply): world_current.ply and, for each
+    future horizon h, world_t+<h>.ply. Colours are the degree-1 SH seen from the agentview (viewmat (4,4)), the
+    figure's camera, baked to degree 0. Returns the paths."""
+    worlds = [("current", {k: world[k][0] for k in losses.GAUSS})]
+    if cfg.has_future:
+        worlds += [(f"t+{h}", {k: world["future"][k][0, s] for k in losses.GAUSS}) for s, h in enumerate(cfg.horizons)]
+    paths, eye = [], splat.camera_centers(viewmat[None])
+    for name, g in worlds:
+        colors = splat.sh_to_color(g["sh"][None], g["means"][None], eye)[0]  # (N, 3)
+        paths.append(os.path.join(out_dir, f"world_{name}.ply"))
+        splat.write_ply(paths[-1], g["means"], g["quats"], g["scales"], g["opacities"], colors)
+    return paths
 
 
 def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, data_dir="data/world_val"):
@@ -517,14 +541,15 @@ def after_training(ckpt_path, episodes):
         print_table(evaluate(policy.deploy(), ["standard"], episodes, EVAL_SEED, LEVELS, EXEC_STEPS, out_dir, videos=1,
                              meta=report_meta(ckpt, ckpt_path), tasks=ckpt["train_config"]["tasks"]))
     if policy.head is not None:
-        print("figure:", world_figure(policy, os.path.join(os.path.dirname(ckpt_path), "world.png")))
+        print("figure:", world_figure(policy, os.path.dirname(ckpt_path)))
 
 
 def parse_args(argv=None):
     """The command line, checked: a bad value exits 2 with one line naming it and the valid choices."""
     p = argparse.ArgumentParser(description="Evaluate a trained policy in closed loop.")
     p.add_argument("--shift", default="standard", help=f"one of {', '.join(sim.SHIFTS)}, or all")
-    p.add_argument("--ckpt", default=DEFAULT_CKPT, help="checkpoint or policy file written by train.py")
+    p.add_argument("--ckpt", default=None, help=f"checkpoint or policy file written by train.py (default "
+                   f"{DEFAULT_CKPT}, or the shipped {SHIPPED_CKPT} until python train.py has written it)")
     p.add_argument("--expert", action="store_true", help="evaluate the scripted expert instead of a checkpoint")
     p.add_argument("--tasks", type=int, default=len(sim.TASKS), help=f"the expert's scene: tasks 1..{len(sim.TASKS)} "
                    "(a checkpoint is evaluated on the tasks it was trained on)")
@@ -582,6 +607,10 @@ def main(argv=None):
                           tag), args.videos, args.batch, meta={"variant": "expert", "run": "expert"}, tasks=args.tasks)
         print_table(report)
         return 0
+    if args.ckpt is None:
+        args.ckpt = DEFAULT_CKPT if os.path.exists(DEFAULT_CKPT) else SHIPPED_CKPT
+        if args.ckpt == SHIPPED_CKPT:
+            print(f"no {DEFAULT_CKPT} yet: evaluating the shipped {SHIPPED_CKPT} (python train.py trains your own)")
     out = args.out or os.path.join("runs", os.path.basename(os.path.dirname(os.path.abspath(args.ckpt))), tag)
     try:
         ckpt = model.load_checkpoint(args.ckpt)
@@ -589,7 +618,7 @@ def main(argv=None):
         if args.exec_steps > policy.cfg.chunk:
             raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk length), got {args.exec_steps}")
         if args.visualize:
-            print("figure:", world_figure(policy, os.path.join(out, "world.png")))
+            print("figure:", world_figure(policy, out), "and the decoded Gaussians as .ply files beside it")
             print(markdown(world_metrics(policy)))
             return 0
     except (FileNotFoundError, ValueError) as e:

@@ -42,6 +42,7 @@ Also here: sh_to_color (degree-1 spherical harmonics) and camera_centers.
 import argparse
 import functools
 import math
+import os
 import time
 
 import torch
@@ -376,6 +377,29 @@ def rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, heig
     acc = out.new_zeros(B * ny * nx, BLOCK * BLOCK, 5).index_copy(0, blocks, out)
     acc = acc.view(B, ny, nx, BLOCK, BLOCK, 5).permute(0, 5, 1, 3, 2, 4)
     return _finish(acc.reshape(B, 5, ny * BLOCK, nx * BLOCK)[:, :, :height, :width], background)
+
+
+# The field's interchange file ---------------------------------------------------------------------------------------
+
+PLY_PROPERTIES = ("x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
+                  "scale_2", "rot_0", "rot_1", "rot_2", "rot_3")   # INRIA 3DGS's save_ply at SH degree 0
+
+
+def write_ply(path, means, quats, scales, opacities, colors):
+    """One world's N Gaussians as the INRIA 3DGS binary little-endian .ply that viewers read (SuperSplat, SIBR,
+    gsplat's viewer): means (N,3) world frame, quats (N,4) wxyz, scales (N,3) and opacities (N,) activated, colors
+    (N,3) in [0,1], stored as degree-0 SH (rgb - 0.5) / C0, opacity as a logit and scales as logs, as 3DGS keeps
+    them before activation; normals are zero. Written to a temp file, then renamed."""
+    o = opacities.detach().double().clamp(1e-7, 1 - 1e-7)
+    cols = [means, torch.zeros_like(means), (colors - 0.5) / SH_C0, torch.log(o / (1 - o))[:, None],
+            torch.log(scales), quats]
+    data = torch.cat([c.detach().double() for c in cols], 1).float()    # (N, 17) in PLY_PROPERTIES order
+    header = "".join(["ply\nformat binary_little_endian 1.0\n", f"element vertex {len(data)}\n",
+                      *(f"property float {name}\n" for name in PLY_PROPERTIES), "end_header\n"])
+    with open(path + ".tmp", "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(data.cpu().numpy().astype("<f4").tobytes())
+    os.replace(path + ".tmp", path)
 
 
 # Benchmark ------------------------------------------------------------------------------------------------------------

@@ -1719,6 +1719,60 @@ def test_visualize_and_probe_print_their_tables(tiny_run, tmp_path, monkeypatch,
     assert os.path.exists(tmp_path / "runs" / os.path.basename(out) / "world" / "world.png")
 
 
+def read_ply(path):
+    """An independent reader of a binary little-endian PLY of float vertex properties: (property names, (N, P))."""
+    with open(path, "rb") as f:
+        lines = []
+        while not lines or lines[-1] != "end_header":
+            lines.append(f.readline().decode("ascii").strip())
+        names = [line.split()[2] for line in lines if line.startswith("property float ")]
+        n = int(next(line.split()[2] for line in lines if line.startswith("element vertex ")))
+        assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
+        return names, np.frombuffer(f.read(), dtype="<f4").reshape(n, len(names))
+
+
+def test_decoded_world_exports_as_inria_ply_that_round_trips(tmp_path):
+    cfg = tiny_cfg("full")
+    policy, batch = make_policy(cfg), make_batch(cfg, B=1)
+    with torch.no_grad():
+        world = policy.decode_world(policy.encode(batch), batch, torch.arange(1))
+    paths = evaluate.export_world(world, cfg, batch["viewmat"][0, 0], str(tmp_path))
+    assert [os.path.basename(p) for p in paths] == ["world_current.ply"] + [f"world_t+{h}.ply" for h in cfg.horizons]
+    inria = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
+             "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]                # INRIA's save_ply at SH degree 0
+    eye = splat.camera_centers(batch["viewmat"][:, 0])
+    for path, g in zip(paths, [world] + [{k: world["future"][k][:, s] for k in losses.GAUSS}
+                                         for s in range(len(cfg.horizons))]):
+        names, data = read_ply(path)
+        col = {n: torch.from_numpy(data[:, i].copy()).double() for i, n in enumerate(names)}
+        assert names == inria and data.shape[0] == g["means"].shape[1]
+        back = lambda *keys: torch.stack([col[k] for k in keys], -1)  # noqa: E731
+        rgb = splat.sh_to_color(g["sh"], g["means"], eye)[0].double()
+        close = lambda a, b: torch.allclose(a, b.double(), atol=1e-6, rtol=1e-6)  # noqa: E731
+        assert close(back("x", "y", "z"), g["means"][0]) and (back("nx", "ny", "nz") == 0).all()
+        assert close(back("f_dc_0", "f_dc_1", "f_dc_2") * splat.SH_C0 + 0.5, rgb)
+        assert close(torch.sigmoid(col["opacity"]), g["opacities"][0])
+        assert close(back("scale_0", "scale_1", "scale_2").exp(), g["scales"][0])
+        assert close(back("rot_0", "rot_1", "rot_2", "rot_3"), g["quats"][0])
+
+
+def test_evaluate_defaults_to_the_shipped_policy_until_a_run_exists(tiny_run, tmp_path, monkeypatch, capsys,
+                                                                    short_episodes):
+    _, out = tiny_run
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(evaluate, "SHIPPED_CKPT", os.path.join(os.path.dirname(__file__), evaluate.SHIPPED_CKPT))
+    args = ["--shift", "layout", "--episodes", "1", "--videos", "0"]
+    assert evaluate.main(args) == 0
+    said = capsys.readouterr().out
+    assert f"no {evaluate.DEFAULT_CKPT} yet: evaluating the shipped" in said and "python train.py" in said
+    report = json.load(open(tmp_path / "runs" / "full_s0" / "eval_layout" / "report.json"))
+    assert report["ckpt"] == evaluate.SHIPPED_CKPT and report["run"] == "full"
+    os.makedirs("runs/full")
+    os.symlink(os.path.join(out, "ckpt.pt"), evaluate.DEFAULT_CKPT)      # a run of one's own: nothing changes
+    assert evaluate.main(args) == 0 and "shipped" not in capsys.readouterr().out
+    assert json.load(open("runs/full/eval_layout/report.json"))["ckpt"] == evaluate.DEFAULT_CKPT
+
+
 @pytest.mark.parametrize("tasks, episodes", [(1, 5), (4, 15)])
 def test_the_expert_solves_every_level_of_the_layout_shift(tmp_path, tasks, episodes):
     report = evaluate.evaluate(None, ["layout"], episodes, evaluate.VAL_SEED, evaluate.LEVELS, 1, str(tmp_path),
