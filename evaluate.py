@@ -619,7 +619,10 @@ def main(argv=None):
             raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk length), got {args.exec_steps}")
         if args.visualize:
             print("figure:", world_figure(policy, out), "and the decoded Gaussians as .ply files beside it")
-            print(markdown(world_metrics(policy)))
+            rows = world_metrics(policy)
+            with open(os.path.join(out, "world.json"), "w") as f:                # the rows below, for the tables
+                json.dump({"ckpt": args.ckpt, "rows": rows}, f, indent=1)
+            print(markdown(rows))
             return 0
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

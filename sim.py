@@ -1,19 +1,14 @@
-"""The world the policy lives in: a MuJoCo tabletop pick-and-place scene.
+"""The world the policy lives in: a MuJoCo tabletop pick-and-place scene, built from MJCF primitives only.
 
-A floating parallel-jaw gripper, two graspable objects (a red cube, a blue cylinder) and two target plates
-(pink, green). The instruction names the task: one of TASKS, "put the {object} on the {plate}"; with one task
-(the paper's Eggplant-to-Pink-Plate) the blue cylinder and the green plate are semantic distractors, with more
-the policy must read which object and plate are meant. The scene is built from MJCF primitives only.
-
-What lives here:
-  PickPlaceEnv  gymnasium-style env (reset/step) with RGB-D from two cameras, a scripted expert and the seven
-                LIBERO-Plus style shifts (camera, robot, language, light, background, noise, layout), levels 1-5.
-  collect()     runs the expert and caches demos (npz) with exact supervision: depth, valid mask, per-pixel
-                body segmentation and every body's pose, from which scene_flow() computes exact 3D flow.
+A floating parallel-jaw gripper, two graspable objects (a red cube, a blue cylinder) and two plates (pink, green);
+the instruction names the task, one of TASKS: "put the {object} on the {plate}". PickPlaceEnv is a gymnasium-style
+env (reset/step) with RGB-D from two cameras, a scripted expert and the seven LIBERO-Plus style shifts, levels 1-5;
+collect() runs the expert and caches demos with exact supervision (depth, valid mask, per-pixel body segmentation,
+every body's pose), from which scene_flow() computes exact 3D flow.
 
 Conventions (../shared/DESIGN.md): metres, seconds, radians; control at 10 Hz; cameras in the OpenCV convention
-(x right, y down, z forward), K in pixels with pixel centres at (j+0.5, i+0.5), viewmat world-to-camera;
-depth is camera-frame z in metres and a pixel with no surface is invalid; quaternions wxyz.
+(x right, y down, z forward), K in pixels with pixel centres at (j+0.5, i+0.5), viewmat world-to-camera; depth is
+camera-frame z in metres and a pixel with no surface is invalid; quaternions wxyz.
 """
 import os
 import sys
@@ -244,32 +239,23 @@ class PickPlaceEnv:
     read from where the objects ended: success, wrong_plate (the object rests on another plate), wrong_object
     (another object rests on a plate), dropped (the object was lifted 2 cm, then let go elsewhere), timeout.
 
-    Shifts (never in training), level L = 1..5; each draw is U(0.8, 1.2) x the nominal value with a random sign
-    (CAMERA_SHIFT etc.); a reset whose task object or plate would leave the agentview (3-pixel margin) is drawn
-    again. Each is named with its LIBERO-Plus counterpart:
-      camera      (camera viewpoints: the agentview orbits, up to +-75 deg, 1.15-2x distance, +-10 deg pan/tilt,
-                  wrist fixed) agentview azimuth +-15L deg, elevation +-4L deg, distance x(1 + 0.15L) or
-                  x(1 - 0.05L), look-at offset 0.03L m (pan), fovy +-3L deg; the wrist camera never moves
-      robot       (robot initial states) the gripper starts 0.03 (1 + L) m from home in a random direction, no
-                  random factor (training: within +-0.03 m per axis, up to 0.052 m)
-      language    (language variations: rewrites, added context, synonyms) three templates per level: 1
-                  paraphrase, 2 polite, 3 question, 4 irrelevant context, 5 descriptive names of object and plate
-                  ("crimson block", "rose dish"); with one task it tests robustness to rephrasing only, with
-                  more also whether the policy still tells the named object and plate apart
-      light       (light conditions) key light turned 15L deg about z and 5L deg in elevation, diffuse
-                  x(1 +- 0.18L), ambient x(1 +- 0.22L), colour tint 0.12L; from level 4 a second light
-                  of 0.25 (L - 3)
-      background  (background textures) 1: the table tinted +-20%; 2: table and floor tinted +-40%; 3: random
-                  table and floor colours, none close to an object or plate colour; 4: a checker of 0.2 m squares
-                  (dark squares at 80%); 5: 0.1 m squares at 60%
-      noise       (sensor noise, agentview only) one corruption per episode: Gaussian blur (sigma L px), motion
-                  blur (4L + 1 px), zoom blur (x(1 + 0.06L)), fog (0.18L toward grey with depth) or pixel noise
-                  (std 12L of 255)
-      layout      (layout: confounding objects, displaced targets) the arrangement and carry direction kept;
-                  L confounders as lures in the object region, or the object (and half the time its plate)
-                  moved 0.012L m beyond its training region (left, right, front or into the gap); both from L4
-    Calibrated on validation seeds against a default pi05 (results/README.md). A draw that would take the task
-    out of view is drawn again, which trims the strongest camera and layout draws.
+    Shifts (never in training), level L = 1..5, each named with its LIBERO-Plus counterpart; a draw is U(0.8, 1.2) x
+    the nominal value per level (CAMERA_SHIFT etc.) with a random sign, and a reset that would take the task object
+    or plate out of the agentview (3-pixel margin) is drawn again, which trims the strongest camera and layout draws:
+      camera      (camera viewpoints) the agentview orbits (azimuth, elevation), moves farther or nearer, pans and
+                  changes its fov; the wrist camera never moves
+      robot       (robot initial states) the gripper starts 0.03 (1 + L) m from home in a random direction
+                  (training: within +-0.03 m per axis)
+      language    (language variations) 1 paraphrase, 2 polite, 3 question, 4 irrelevant context, 5 descriptive
+                  names of object and plate ("crimson block", "rose dish")
+      light       (light conditions) the key light turned and tilted, its diffuse and ambient scaled and tinted; a
+                  second, coloured light from level 4
+      background  (background textures) 1-2 table (and floor) tinted, 3 random colours none close to a task colour,
+                  4-5 checkers of 0.2 and 0.1 m squares
+      noise       (sensor noise, agentview only) one of Gaussian, motion or zoom blur, fog with depth, pixel noise
+      layout      (layout) L confounders as lures in the object region, or the object (and half the time its
+                  plate) moved 0.012 L m beyond its training region; both from level 4
+    Calibrated on validation seeds against the fine-tuned pi05 (results/README.md).
     """
 
     def __init__(self, shift="standard", level=3, image_size=64, camera_jitter=False, tasks=1):
@@ -622,15 +608,14 @@ def corrupt(rgb, depth, kind, strength, angle, rng):
 def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_noise=0.004, camera_jitter=True,
             tasks=1, verbose=True):
     """Run the expert (executing its action plus Gaussian noise, storing the clean action, DART style) and cache
-    one npz per successful episode under out_dir. Returns the list of episode files. Seeds seed, seed+1, ...
-    camera_jitter: the agentview jitters by CAMERA_JITTER between episodes (False: LIBERO's fixed camera).
-    tasks: the episode of seed s does TASKS[s % tasks], so 50 * tasks episodes give 50 demos a task, as in LIBERO
-    (the expert solves every training episode; a failed one would be skipped and counted).
+    one npz per successful episode (seeds seed, seed+1, ...) under out_dir; returns the episode files. The episode
+    of seed s does TASKS[s % tasks], so 50 * tasks episodes give 50 demos a task, as in LIBERO; camera_jitter: the
+    agentview jitters by CAMERA_JITTER (False: LIBERO's fixed camera). Failed expert episodes are skipped, counted.
 
     Per step t (T steps): rgb (T,V,H,W,3) uint8, depth (T,V,H,W) float32 m, valid (T,V,H,W) bool, seg (T,V,H,W)
     int16 body id (-1 none), K (T,V,3,3), viewmat (T,V,4,4), state (T,4), action (T,4), poses (T,nbody,7)
     world pos + quat wxyz of every body, target (T,2,3) world positions of the named object and plate (metres);
-    instruction str. Failed expert episodes are skipped (and counted).
+    instruction str.
     """
     os.makedirs(out_dir, exist_ok=True)
     env = PickPlaceEnv("standard", image_size=image_size, camera_jitter=camera_jitter, tasks=tasks)

@@ -26,7 +26,7 @@ packed=False, 16x16 tiles, "RGB+ED", no background: black), written for a CPU an
 
 `rasterize_dense` is that definition for every (pixel, Gaussian) pair with plain autograd: read it first. The
 tiled `rasterize`, which training calls, gives the same image and gradients (the tests) for a fraction of the work
-(`python splat.py --bench`; a `full` training step takes 2.1x as long with the dense one). Only its computing is
+(`python train.py --bench` times a `full` training step with each). Only its computing is
 ours.  The box with k = sqrt(2 ln(255 o)) bounds the ellipse o exp(-sigma) = 1/255, so for o <= 1 pixels outside it
 are skipped anyway: work goes in 8x8 blocks, each listing the Gaussians whose box reaches it, with the image of
 16x16 tiles.  For o > 1 (allowed, as in gsplat; k is capped at 3.33) a block takes its whole tile's list.
@@ -35,15 +35,13 @@ sqrt(2 ln 255) < 3.33.)  sigma is computed as a sum of squares, (s dx + t dy)^2 
 splits into terms per pixel row and column of a block, and alpha as exp(log o - sigma): changes at rounding level.
 Blocks, longest list first, go in cache-sized runs, each padded only to its own longest list.  Against a
 transcription of gsplat 1.5.3's kernels (the tests; 500 to 3000 Gaussians, 64x64 to 128x128): rgb, depth and alpha
-within 1e-12 in float64 and 1e-4 in float32, where a pair whose alpha rounds across 1/255 may differ more.
+within 1e-10 in float64 and 1e-4 in float32 (the tests' bounds).
 
 Also here: sh_to_color (degree-1 spherical harmonics) and camera_centers.
 """
-import argparse
 import functools
 import math
 import os
-import time
 
 import torch
 import torch.nn.functional as F
@@ -400,62 +398,3 @@ def write_ply(path, means, quats, scales, opacities, colors):
         f.write(header.encode("ascii"))
         f.write(data.cpu().numpy().astype("<f4").tobytes())
     os.replace(path + ".tmp", path)
-
-
-# Benchmark ------------------------------------------------------------------------------------------------------------
-
-def bench_scene(batch, n, size, seed=0):
-    """n Gaussians of 1-3 cm at 0.5-1 m depth, spread a little wider than a 60 degree view."""
-    gen = torch.Generator().manual_seed(seed)
-    rand = functools.partial(torch.rand, generator=gen)
-    z = 0.5 + 0.5 * rand(batch, n, 1)
-    f = 0.5 * size / math.tan(math.radians(30))
-    K = torch.tensor([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]])
-    return dict(means=torch.cat([(2 * rand(batch, n, 2) - 1) * 0.6 * z, z], -1),
-                quats=torch.randn(batch, n, 4, generator=gen),
-                scales=0.01 + 0.02 * rand(batch, n, 3),
-                opacities=0.1 + 0.8 * rand(batch, n), colors=rand(batch, n, 3),
-                viewmats=torch.eye(4).repeat(batch, 1, 1), Ks=K.repeat(batch, 1, 1),
-                width=size, height=size)
-
-
-def _bench():
-    torch.set_num_threads(2)
-    print(f"{'renderer':>8} {'B x N':>9} {'size':>7} {'fwd ms':>8} {'fwd+bwd ms':>11}")
-    for size in (64, 128):
-        scene = bench_scene(8, 2048, size)
-        for name in ("means", "quats", "scales", "opacities", "colors"):
-            scene[name].requires_grad_(True)
-
-        def run(render, backward, images):                             # dense: one by one (memory)
-            for s in images:
-                with torch.set_grad_enabled(backward):
-                    out = render(**{k: v[s] if torch.is_tensor(v) else v for k, v in scene.items()})
-                if backward:
-                    sum(o.sum() for o in out).backward()
-
-        ms = {}
-        for label, render, images, reps in (
-                ("tiled", rasterize, [slice(None)], 5),
-                ("dense", rasterize_dense, [slice(i, i + 1) for i in range(8)], 1)):
-            for backward in (False, True):
-                times = []
-                for _ in range(reps + (reps > 1)):                     # + a warm-up run
-                    start = time.perf_counter()
-                    run(render, backward, images)
-                    times.append(time.perf_counter() - start)
-                ms[label, backward] = 1e3 * min(times[-reps:])         # min: the machine is shared
-            print(f"{label:>8} {'8 x 2048':>9} {f'{size}x{size}':>7} {ms[label, False]:8.1f} "
-                  f"{ms[label, True]:11.1f}")
-        print(f"{'speed-up':>8} {'':>9} {'':>7} {ms['dense', False] / ms['tiled', False]:7.1f}x "
-              f"{ms['dense', True] / ms['tiled', True]:10.1f}x")
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description="Gaussian splatting rasterizer.")
-    parser.add_argument("--bench", action="store_true",
-                        help="time the tiled renderer against the dense reference")
-    if parser.parse_args().bench:
-        _bench()
-    else:
-        parser.print_help()

@@ -499,6 +499,21 @@ def _splat_grads(render, scene, cotangents, names=SPLAT_ARGS):
     return out, torch.autograd.grad(loss, [leaves[k] for k in names])
 
 
+def bench_scene(batch, n, size, seed=0):
+    """n Gaussians of 1-3 cm at 0.5-1 m depth, spread a little wider than a 60 degree view."""
+    gen = torch.Generator().manual_seed(seed)
+    rand = functools.partial(torch.rand, generator=gen)
+    z = 0.5 + 0.5 * rand(batch, n, 1)
+    f = 0.5 * size / math.tan(math.radians(30))
+    K = torch.tensor([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]])
+    return dict(means=torch.cat([(2 * rand(batch, n, 2) - 1) * 0.6 * z, z], -1),
+                quats=torch.randn(batch, n, 4, generator=gen),
+                scales=0.01 + 0.02 * rand(batch, n, 3),
+                opacities=0.1 + 0.8 * rand(batch, n), colors=rand(batch, n, 3),
+                viewmats=torch.eye(4).repeat(batch, 1, 1), Ks=K.repeat(batch, 1, 1),
+                width=size, height=size)
+
+
 def _one_gaussian(p_cam, scale, opacity, W=13, H=9, fx=10.0, fy=11.0, cx=6.3, cy=4.1,
             dtype=torch.float64, quat=(1.0, 0.0, 0.0, 0.0)):
     """One Gaussian at camera-frame point p_cam, identity camera pose."""
@@ -527,7 +542,7 @@ def test_splat_matches_gsplat_transcription(seed):
 
 def _issue_scene(name, dtype):
     if name == "2048 at 64x64":
-        scene = splat.bench_scene(1, 2048, 64, seed=0)
+        scene = bench_scene(1, 2048, 64, seed=0)
     else:                                                           # "500 at 96x72, off-axis"
         scene = _splat_scene(9, B=1, N=500, W=96, H=72, dtype=torch.float32)
     return {k: v.to(dtype) if torch.is_tensor(v) else v for k, v in scene.items()}
@@ -614,7 +629,7 @@ def test_gsplat_box_rules_give_the_same_image_when_opacity_is_at_most_one():
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_splat_matches_dense_forward_and_gradients(seed):
-    scene = splat.bench_scene(3, 300, 40, seed=seed)
+    scene = bench_scene(3, 300, 40, seed=seed)
     scene["height"] = 28
     scene["Ks"][:, 0, 2], scene["Ks"][:, 1, 2] = 17.3, 11.8
     scene["opacities"][:, :20], scene["scales"][:, :20] = 1.0, 0.1  # alpha clamped at 0.999
@@ -1334,7 +1349,7 @@ def test_masked_terms_ignore_invalid_pixels():
 def fake_world(R=1, N=30, Hn=4, S=8, V=1, slots=(2,), seed=5):
     """A Current World of R samples, its gated residual futures and random targets for V views at size S."""
     g = torch.Generator().manual_seed(seed)
-    sc = splat.bench_scene(R, N, S, seed=seed)
+    sc = bench_scene(R, N, S, seed=seed)
     world = {"means": sc["means"], "quats": sc["quats"], "scales": sc["scales"] * 3, "opacities": sc["opacities"],
              "sh": torch.rand(R, N, 4, 3, generator=g) - 0.5}
     delta, gate = torch.randn(R, Hn, N, 3, generator=g) * 0.01, torch.rand(R, Hn, N, generator=g)
@@ -1594,7 +1609,7 @@ def test_bench_trains_with_the_model_flags_and_loss_weights_given(tiny_run, monk
         (policy.cfg.variant, policy.cfg.field_dim, policy.cfg.d_model, weights.flow)))
     train.bench(cfg, w, model_fields, ["pi05", "full"], steps=1)
     d = train.TINY["d_model"]
-    assert seen == [("pi05", 32, d, 0.0), ("full", 32, d, 0.0)] * 3       # 2 warm-up rounds + 1, two variants
+    assert seen == [("pi05", 32, d, 0.0), ("full", 32, d, 0.0), ("full", 32, d, 0.0)] * 3  # and the dense rasterizer
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -1715,6 +1730,8 @@ def test_visualize_and_probe_print_their_tables(tiny_run, tmp_path, monkeypatch,
     text = capsys.readouterr().out
     assert "| current |" in text and "| future t+8 |" in text and "| background |" in text
     assert os.path.getsize(tmp_path / "vis" / "world.png") > 1000 and sorted(os.listdir(out)) == before
+    rows = json.load(open(tmp_path / "vis" / "world.json"))["rows"]
+    assert [r["render"] for r in rows] == ["current"] + [f"future t+{h}" for h in (2, 4, 6, 8)]
     assert evaluate.main(["--ckpt", ckpt, "--visualize"]) == 0                # default: runs/<folder>/world
     assert os.path.exists(tmp_path / "runs" / os.path.basename(out) / "world" / "world.png")
 
