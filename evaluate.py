@@ -515,6 +515,24 @@ def report_meta(ckpt, path):
             "train_steps": ckpt["step"], "base_sha256": None if tc["from_scratch"] else tc["base_sha256"]}
 
 
+def free_cores(sample=0.3, stat="/proc/stat"):
+    """The thread count for this machine as it is now: its cores minus those busy with other work, sampled over
+    `sample` seconds before any of ours runs (Linux /proc/stat; elsewhere the load average), at most torch's
+    default (OMP_NUM_THREADS pins it). A thread pool that shares a core with another program stalls at every
+    barrier: 2 threads beside one busy core took 2.7x a 1-thread step (results/README.md, "Speed")."""
+    n = os.cpu_count() or 1
+    try:
+        def jiffies():                                                    # (busy, all) of every core so far
+            with open(stat) as f:
+                v = [int(x) for x in f.readline().split()[1:8]]
+            return sum(v) - v[3] - v[4], sum(v)                           # idle and iowait are not busy
+        (b0, a0), _, (b1, a1) = jiffies(), time.sleep(sample), jiffies()
+        busy = n * (b1 - b0) / max(a1 - a0, 1)
+    except OSError:
+        busy = os.getloadavg()[0]
+    return max(1, min(torch.get_num_threads(), n - round(busy)))
+
+
 def markdown(rows):
     """A list of dicts -> a markdown table, one column per key seen (blank where a row lacks it), floats to 3
     significant digits."""
@@ -598,7 +616,7 @@ def main(argv=None):
             print(f"error: {e}", file=sys.stderr)
             return 2
         return 0
-    torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
+    torch.set_num_threads(free_cores())
     levels = LEVELS if args.level is None else (args.level,)
     shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
     tag = "world" if args.visualize else f"eval_{args.shift}" + (f"_l{args.level}" if args.level else "")

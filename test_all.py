@@ -1964,6 +1964,22 @@ def test_augmentation_colour_jitter_within_openpi_ranges(demo, monkeypatch):
     assert torch.allclose(out, grey, atol=1e-6)
 
 
+def test_free_cores_leave_out_the_cores_other_programs_keep_busy(tmp_path, monkeypatch):
+    stat = tmp_path / "stat"
+
+    def threads(busy_share):                                             # of 1000 jiffies over both cores
+        stat.write_text("cpu 100 0 100 800 0 0 0 0 0 0\n")
+        b = int(1000 * busy_share)
+        monkeypatch.setattr(evaluate.time, "sleep", lambda _: stat.write_text(
+            f"cpu {100 + b} 0 100 {1800 - b} 0 0 0 0 0 0\n"))
+        return evaluate.free_cores(stat=str(stat))
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
+    assert (threads(0.0), threads(0.1), threads(0.5), threads(1.0)) == (2, 2, 1, 1)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 1)             # OMP_NUM_THREADS=1 pins it
+    assert threads(0.0) == 1
+
+
 def test_wilson_interval():
     lo, hi = evaluate.wilson(45, 50)
     assert abs(lo - 0.786) < 2e-3 and abs(hi - 0.957) < 2e-3              # the textbook values for 45/50

@@ -157,10 +157,9 @@ def clip_gradients(policy, max_norm):
 # ------------------------------------------------------------------ the training loop
 def train(cfg, weights, model_fields=None, resume=False, base=None):
     """Train one policy; returns (checkpoint path, trained policy). model_fields: ModelConfig fields to change.
-    Stage 2 (cfg.from_scratch False) starts from the base (load_base(cfg.base, ...) unless given), stage 1 and
-    --from-scratch from random weights. resume: continue <out>/ckpt.pt as it was configured (only steps and device
-    come from cfg). Under torchrun every rank trains on its own shard with batch_size / world_size samples; only
-    rank 0 logs and checkpoints."""
+    Stage 2 starts from the base (load_base unless given), stage 1 (--from-scratch) from random weights. resume:
+    continue <out>/ckpt.pt as it was configured (only steps and device come from cfg). Under torchrun every rank
+    trains on its own shard with batch_size / world_size samples; only rank 0 logs and checkpoints."""
     ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
     prior = model.load_checkpoint(ckpt_path) if resume else None
     if prior is not None:
@@ -189,8 +188,8 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
     ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())  # after DDP's broadcast
     ema.to(device).eval().requires_grad_(False)
     log = print if rank == 0 else (lambda *a, **k: None)
-    log(f"training {run_label(cfg, mcfg, weights)} on {device} x {world} from {start}: {demos.n} samples from "
-        f"{len(files)} demos, {policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
+    log(f"training {run_label(cfg, mcfg, weights)} on {device} x {world}, {torch.get_num_threads()} threads, from "
+        f"{start}: {len(files)} demos, {policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
     saved, t_log, t_start, start_step = step if prior is not None else None, time.time(), time.time(), step
     while step < cfg.steps:
         t0 = time.time()
@@ -653,7 +652,7 @@ def parse_args(argv=None):
 
 def main(argv=None):
     cfg, model_fields, weights, args = parse_args(argv)
-    torch.set_num_threads(min(torch.get_num_threads(), os.cpu_count() or 1))
+    torch.set_num_threads(evaluate.free_cores())                         # a busy core is not ours to share
     if args["bench"]:
         bench(cfg, weights, model_fields, model.VARIANTS)
         return
