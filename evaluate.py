@@ -515,12 +515,14 @@ def report_meta(ckpt, path):
             "train_steps": ckpt["step"], "base_sha256": None if tc["from_scratch"] else tc["base_sha256"]}
 
 
-def free_cores(sample=0.3, stat="/proc/stat"):
+def free_cores(sample=0.1, stat="/proc/stat"):
     """The thread count for this machine as it is now: its cores minus those busy with other work, sampled over
     `sample` seconds before any of ours runs (Linux /proc/stat; elsewhere the load average), at most torch's
-    default (OMP_NUM_THREADS pins it). A thread pool that shares a core with another program stalls at every
-    barrier: 2 threads beside one busy core took 2.7x a 1-thread step (results/README.md, "Speed")."""
+    default; OMP_NUM_THREADS, when set, pins it. A thread pool that shares a core with another program stalls at
+    every barrier: 2 threads beside one busy core took 2.7x a 1-thread step (results/README.md, "Speed")."""
     n = os.cpu_count() or 1
+    if "OMP_NUM_THREADS" in os.environ or torch.get_num_threads() == 1:
+        return torch.get_num_threads()
     try:
         def jiffies():                                                    # (busy, all) of every core so far
             with open(stat) as f:

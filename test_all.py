@@ -1973,11 +1973,12 @@ def test_free_cores_leave_out_the_cores_other_programs_keep_busy(tmp_path, monke
         monkeypatch.setattr(evaluate.time, "sleep", lambda _: stat.write_text(
             f"cpu {100 + b} 0 100 {1800 - b} 0 0 0 0 0 0\n"))
         return evaluate.free_cores(stat=str(stat))
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
     monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
     assert (threads(0.0), threads(0.1), threads(0.5), threads(1.0)) == (2, 2, 1, 1)
-    monkeypatch.setattr(torch, "get_num_threads", lambda: 1)             # OMP_NUM_THREADS=1 pins it
-    assert threads(0.0) == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")                           # pinned: the load is not asked
+    assert threads(1.0) == 2
 
 
 def test_wilson_interval():
