@@ -111,8 +111,8 @@ TINY = {"from_scratch": True, "episodes": 2, "steps": 4, "batch_size": 4, "warmu
         "d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # model.ModelConfig
 NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every", "base",
               "base_sha256")
-HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "detach_image_features",
-             "fine_image_features", "field_size", "field_dim", "depth_min", "depth_max", "scale_log_range")
+HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "field_size", "field_dim",
+             "depth_min", "depth_max", "scale_log_range")
 TOKENS_ONLY = ("n_state_tokens", "n_pred_tokens", "horizons", "fresh_lr_scale")
 NEW_PARTS = ("world.", "head.")  # names of the parts a pi05 base lacks: the world tokens and the head
 
