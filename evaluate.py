@@ -551,11 +551,11 @@ def _accumulate(sums, key, x, mask):
     entry[1] += int(mask.expand_as(x).sum())
 
 
-def after_training(ckpt_path, episodes):
-    """What train.py runs at the end: a short standard evaluation (none for episodes=0) and, for variants with a
-    head, the decoded-world figure."""
+def after_training(ckpt_path):
+    """What train.py runs at the end: a short standard evaluation (the run's eval_episodes, as its checkpoint was
+    configured, so a resumed run keeps its own) and, for variants with a head, the decoded-world figure."""
     ckpt = model.load_checkpoint(ckpt_path)
-    policy = model.Policy.from_checkpoint(ckpt)
+    policy, episodes = model.Policy.from_checkpoint(ckpt), ckpt["train_config"]["eval_episodes"]
     if episodes > 0:
         out_dir = os.path.join(os.path.dirname(ckpt_path), "eval")
         print_table(evaluate(policy.deploy(), ["standard"], episodes, EVAL_SEED, LEVELS, EXEC_STEPS, out_dir, videos=1,

@@ -1811,6 +1811,16 @@ def test_resume_continues_exactly(tiny_run, tmp_path):
         assert torch.allclose(a["model"][k], b["model"][k], atol=1e-6), k
 
 
+def test_resume_keeps_the_runs_own_settings_to_the_end(tiny_run, tmp_path):
+    """--resume continues as the run was configured, its closing evaluation included (eval_episodes 0: none)."""
+    data, _ = tiny_run
+    out = str(tmp_path / "r")
+    train.main(tiny_args(data, out, "--steps", "2", "--eval-episodes", "0"))
+    train.main(tiny_args(data, out, "--steps", "4", "--resume"))           # --tiny's eval_episodes=1 is not used
+    assert model.load_checkpoint(os.path.join(out, "ckpt.pt"))["step"] == 4
+    assert not os.path.exists(os.path.join(out, "eval"))
+
+
 def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypatch):
     data, _ = tiny_run
     cfg, fields_, w, _ = train.parse_args(tiny_args(data, str(tmp_path)))

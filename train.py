@@ -673,7 +673,7 @@ def main(argv=None):
         sha = write_policy(ckpt_path, cfg.base, command=command)
         print(f"base: {cfg.base} ({os.path.getsize(cfg.base) / 2**20:.1f} MB), SHA-256 {sha}; fine-tune from it with "
               f"--base {cfg.base} --base-sha256 {sha}, or record it as train.BASE_SHA256 to ship it")
-    evaluate.after_training(ckpt_path, cfg.eval_episodes)
+    evaluate.after_training(ckpt_path)
 
 
 if __name__ == "__main__":
