@@ -530,8 +530,8 @@ def free_cores(sample=0.1, stat="/proc/stat"):
             return sum(v) - v[3] - v[4], sum(v)                           # idle and iowait are not busy
         (b0, a0), _, (b1, a1) = jiffies(), time.sleep(sample), jiffies()
         busy = n * (b1 - b0) / max(a1 - a0, 1)
-    except OSError:
-        busy = os.getloadavg()[0]
+    except OSError:                                                      # no /proc: the load average, if any
+        busy = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
     return max(1, min(torch.get_num_threads(), n - round(busy)))
 
 
