@@ -142,11 +142,15 @@ def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos
         env.renderer.close()
     report = {**(meta or {}), "episodes": records, "rates": rates(records, shifts), "levels": list(levels),
               "exec_steps": exec_steps, "tasks": tasks}
-    tmp = os.path.join(out_dir, "report.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(report, f, indent=1)
-    os.replace(tmp, os.path.join(out_dir, "report.json"))
+    write_json(os.path.join(out_dir, "report.json"), report)
     return report
+
+
+def write_json(path, obj):
+    """Write to a temp file, then rename: an interrupted run never leaves half a report."""
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(path + ".tmp", path)
 
 
 def rates(records, shifts):
@@ -246,9 +250,8 @@ def main_table(cell, variants, shifts, seeds, pairs, diff):
     lines = [head + last, "|---" * (len(variants) + 1 + bool(n)) + "|"]
     for s in shifts:
         row = [f"{100 * cell[v, s][0]:.1f} ({100 * cell[v, s][1]:.0f}-{100 * cell[v, s][2]:.0f}, n={cell[v, s][3]})"
-               for v in variants]
-        lines.append(f"| {'**Overall**' if s == 'overall' else s} | " + " | ".join(row + ([diff(variants[-1], s)]
-                                                                                      if n else [])) + " |")
+               for v in variants] + ([diff(variants[-1], s)] if n else [])
+        lines.append(f"| {'**Overall**' if s == 'overall' else s} | " + " | ".join(row) + " |")
     return lines
 
 
@@ -519,7 +522,7 @@ def free_cores(sample=0.1, stat="/proc/stat"):
     """The thread count for this machine as it is now: its cores minus those busy with other work, sampled over
     `sample` seconds before any of ours runs (Linux /proc/stat; elsewhere the load average), at most torch's
     default; OMP_NUM_THREADS, when set, pins it. A thread pool that shares a core with another program stalls at
-    every barrier: 2 threads beside one busy core took 2.7x a 1-thread step (results/README.md, "Speed")."""
+    every barrier: 2 threads beside one busy core took 2.0x a 1-thread step (results/README.md, "Speed")."""
     n = os.cpu_count() or 1
     if "OMP_NUM_THREADS" in os.environ or torch.get_num_threads() == 1:
         return torch.get_num_threads()
@@ -640,8 +643,7 @@ def main(argv=None):
         if args.visualize:
             print("figure:", world_figure(policy, out), "and the decoded Gaussians as .ply files beside it")
             rows = world_metrics(policy)
-            with open(os.path.join(out, "world.json"), "w") as f:                # the rows below, for the tables
-                json.dump({"ckpt": args.ckpt, "rows": rows}, f, indent=1)
+            write_json(os.path.join(out, "world.json"), {"ckpt": args.ckpt, "rows": rows})  # for the tables
             print(markdown(rows))
             return 0
     except (FileNotFoundError, ValueError) as e:

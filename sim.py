@@ -217,6 +217,7 @@ class RGBDRenderer:
                 lut[g.segid + 1] = g.objid
         return rgb, depth, lut[np.minimum(segid, self.scene.ngeom)]
 
+
 class PickPlaceEnv:
     """Pick the object the instruction names, place it on the plate it names (one of TASKS[:tasks] per episode).
 

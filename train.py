@@ -580,22 +580,22 @@ def bench(cfg, weights, model_fields, variants, steps=20):
     demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
     for policy, _ in runs.values():
         policy.set_normalization(*demos.stats())
-    rows = [*variants, *(["full, dense rasterizer"] if "full" in variants else [])]  # what the tiled one buys
-    runs["full, dense rasterizer"] = runs.get("full")
+    rows = {v: splat.rasterize for v in variants}                        # row: the rasterizer it trains with
+    if "full" in variants:                                               # what the tiled rasterizer buys
+        rows["full, dense rasterizer"] = splat.rasterize_dense
     rng, times = np.random.default_rng(0), {v: [] for v in rows}
     for i in range(steps + 2):                                           # 2 warm-up rounds
-        for v in rows:
-            dense = v.endswith("dense rasterizer")
-            with mock.patch.object(splat, "rasterize", splat.rasterize_dense if dense else splat.rasterize):
+        for v, rasterize in rows.items():
+            with mock.patch.object(splat, "rasterize", rasterize):
                 t0 = time.perf_counter()
-                train_step(*runs[v], demos, cfg, weights, rng, torch.device("cpu"))
+                train_step(*runs[v.split(",")[0]], demos, cfg, weights, rng, torch.device("cpu"))
             if i >= 2:
                 times[v].append(time.perf_counter() - t0)
     base = np.median(times[variants[0]])
     print(f"| variant | parameters (M) | ms / training step (batch {cfg.batch_size}, median of {steps}) "
           f"| ratio to {variants[0]} |\n|---|---|---|---|")
     for v in rows:
-        print(f"| {v} | {runs[v][0].param_counts()['total'] / 1e6:.3f} | {np.median(times[v]) * 1e3:.0f} "
+        print(f"| {v} | {runs[v.split(',')[0]][0].param_counts()['total'] / 1e6:.3f} | {np.median(times[v]) * 1e3:.0f} "
               f"| {np.median(times[v]) / base:.2f} |")
 
 
