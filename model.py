@@ -317,9 +317,6 @@ class GaussianDecoder(nn.Module):
         self.geo = nn.Sequential(nn.Conv2d(C, C, 3, padding=1), nn.GELU())  # F^G -> F^geo
         self.geo_out = nn.Conv2d(C, 1 + 3 + 4 + 1, 1)  # depth, scale, quaternion, opacity
         self.app = nn.Sequential(nn.Conv2d(2 * C, C, 1), nn.GELU(), nn.Conv2d(C, 4 * 3, 1))  # degree-1 SH, RGB
-        # Every depth starts near its camera (sigmoid(-4): depth_min + 1.8% of the range, 8.5 cm), in front of
-        # the surfaces: started behind them, one view's Gaussians hide behind the other's and get no gradient
-        nn.init.constant_(self.geo_out.bias[:1], -4.0)
 
     def forward(self, field, img_feat, K, viewmat):
         cfg, (B, V) = self.cfg, field.shape[:2]

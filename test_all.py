@@ -1009,7 +1009,6 @@ def test_shapes_every_variant(variant):
     assert w["means"].shape == (B, N, 3) and w["quats"].shape == (B, N, 4) and w["scales"].shape == (B, N, 3)
     assert w["opacities"].shape == (B, N) and w["sh"].shape == (B, N, 4, 3) and w["depth"].shape == (B, V, f, f)
     assert bool((w["depth"] >= cfg.depth_min).all() and (w["depth"] <= cfg.depth_max).all())
-    assert bool((w["depth"] < 0.1).all())  # a fresh head starts in front of every surface (GaussianDecoder)
     assert torch.allclose(w["quats"].norm(dim=-1), torch.ones(B, N), atol=1e-5)
     assert bool((w["opacities"] > 0).all() and (w["opacities"] < 1).all() and (w["scales"] > 0).all())
     if not cfg.has_future:
