@@ -580,23 +580,23 @@ def bench(cfg, weights, model_fields, variants, steps=20):
     demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
     for policy, _ in runs.values():
         policy.set_normalization(*demos.stats())
-    rows = {v: splat.rasterize for v in variants}                        # row: the rasterizer it trains with
+    rows = {v: (v, splat.rasterize) for v in variants}                   # label: (variant, rasterizer it trains with)
     if "full" in variants:                                               # what the tiled rasterizer buys
-        rows["full, dense rasterizer"] = splat.rasterize_dense
-    rng, times = np.random.default_rng(0), {v: [] for v in rows}
+        rows["full, dense rasterizer"] = ("full", splat.rasterize_dense)
+    rng, times = np.random.default_rng(0), {label: [] for label in rows}
     for i in range(steps + 2):                                           # 2 warm-up rounds
-        for v, rasterize in rows.items():
+        for label, (v, rasterize) in rows.items():
             with mock.patch.object(splat, "rasterize", rasterize):
                 t0 = time.perf_counter()
-                train_step(*runs[v.split(",")[0]], demos, cfg, weights, rng, torch.device("cpu"))
+                train_step(*runs[v], demos, cfg, weights, rng, torch.device("cpu"))
             if i >= 2:
-                times[v].append(time.perf_counter() - t0)
+                times[label].append(time.perf_counter() - t0)
     base = np.median(times[variants[0]])
     print(f"| variant | parameters (M) | ms / training step (batch {cfg.batch_size}, median of {steps}) "
           f"| ratio to {variants[0]} |\n|---|---|---|---|")
-    for v in rows:
-        print(f"| {v} | {runs[v.split(',')[0]][0].param_counts()['total'] / 1e6:.3f} | {np.median(times[v]) * 1e3:.0f} "
-              f"| {np.median(times[v]) / base:.2f} |")
+    for label, (v, _) in rows.items():
+        print(f"| {label} | {runs[v][0].param_counts()['total'] / 1e6:.3f} | {np.median(times[label]) * 1e3:.0f} "
+              f"| {np.median(times[label]) / base:.2f} |")
 
 
 # ------------------------------------------------------------------ command line: one flag per dataclass field
