@@ -2,7 +2,9 @@
 
   L_act  flow-matching velocity MSE of the Action Expert (pi0 / pi0.5).
   L_cur  the Current World G_t rendered with the cameras of t against the observation at t (eq:current_objective):
-         RGB (L1 + D-SSIM), metric depth and alpha on valid pixels, and a scale regulariser.
+         RGB (L1 + D-SSIM), metric depth and alpha on valid pixels, and a scale regulariser. Metric depth is
+         supervised twice: the rendered depth, and the depth map bar D_t that H_geo predicts for every view
+         (eq:gaussian_attributes), at each Gaussian's pixel.
   L_fut  each Future World G_{t+h} rendered with the cameras of t+h against the observation at t+h (RGB, depth),
          the 3D motion of each Gaussian against the exact flow of its source pixel (L_flow) and, for gated futures,
          static consistency (L_stat), both squared errors in dm^2 (eq:future_objective).
@@ -28,7 +30,7 @@ class LossWeights:
     fut: float = 0.1       # lambda_fut, weight of the Future World objective L_fut (as lambda_cur)
     rgb: float = 1.0       # lambda_rgb, L1 + D-SSIM photometric term (current and future)
     ssim: float = 0.2      # share of (1 - SSIM) inside L_rgb, as in 3DGS
-    depth: float = 1.0     # lambda_depth, L1 metric depth in metres on valid pixels (current and future)
+    depth: float = 1.0     # lambda_depth, L1 metric depth in metres on valid pixels (current, bar D_t, future)
     alpha: float = 0.5     # lambda_alpha, coverage: valid pixels must be opaque (current only, as in the paper)
     reg: float = 0.1       # lambda_reg, penalty on Gaussian scales above reg_scale (keeps splats local)
     reg_scale: float = 0.05  # metres, the scale above which lambda_reg penalises
@@ -108,15 +110,20 @@ def photometric(rgb, target, w):
 def current_loss(world, tgt, w):
     """L_cur = lambda_rgb L_rgb + lambda_depth L_depth + lambda_alpha L_alpha + lambda_reg L_reg
     (eq:current_objective). world: the Current World of R samples (R,N,...); tgt: their images seen from V views,
-    (R*V, ...) sample-major: "rgb" (R*V,3,S,S), "depth" and "valid" (R*V,1,S,S), "K" at size S, "viewmat".
-    Returns the loss, its terms and the rendered images."""
+    (R*V, ...) sample-major: "rgb" (R*V,3,S,S), "depth" and "valid" (R*V,1,S,S), "K" at size S, "viewmat", and
+    for every view (rendered or not) the depth and validity at each Gaussian's pixel, "gauss_depth" and
+    "gauss_valid" (R,V_all,f,f). Returns the loss, its terms and the rendered images."""
     V = len(tgt["K"]) // len(world["means"])
     rgb, depth, alpha = render(per_view(world, V), tgt)
+    # Depth twice: the render, and bar D_t (eq:gaussian_attributes) of every view, so that each view's own
+    # Gaussians are placed even where the other view's already draw its pixels.
     terms = {"rgb": photometric(rgb, tgt["rgb"], w),
              "depth": masked_mean((depth - tgt["depth"]).abs(), tgt["valid"]),
+             "depth_map": masked_mean((world["depth"] - tgt["gauss_depth"]).abs(), tgt["gauss_valid"]),
              "alpha": masked_mean(1 - alpha, tgt["valid"]),
              "reg": F.relu(world["scales"] - w.reg_scale).mean() / w.reg_scale}
-    loss = w.rgb * terms["rgb"] + w.depth * terms["depth"] + w.alpha * terms["alpha"] + w.reg * terms["reg"]
+    loss = w.rgb * terms["rgb"] + w.depth * (terms["depth"] + terms["depth_map"]) + w.alpha * terms["alpha"] \
+        + w.reg * terms["reg"]
     return loss, terms, (rgb, depth, alpha)
 
 

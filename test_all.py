@@ -1351,7 +1351,7 @@ def fake_world(R=1, N=30, Hn=4, S=8, V=1, slots=(2,), seed=5):
     g = torch.Generator().manual_seed(seed)
     sc = bench_scene(R, N, S, seed=seed)
     world = {"means": sc["means"], "quats": sc["quats"], "scales": sc["scales"] * 3, "opacities": sc["opacities"],
-             "sh": torch.rand(R, N, 4, 3, generator=g) - 0.5}
+             "sh": torch.rand(R, N, 4, 3, generator=g) - 0.5, "depth": torch.rand(R, 2, 3, 5, generator=g)}
     delta, gate = torch.randn(R, Hn, N, 3, generator=g) * 0.01, torch.rand(R, Hn, N, generator=g)
     world["future"] = {**{k: world[k][:, None].expand(R, Hn, *world[k].shape[1:]) for k in losses.GAUSS},
                        "delta": delta, "gate": gate, "motion": gate[..., None] * delta}
@@ -1361,7 +1361,8 @@ def fake_world(R=1, N=30, Hn=4, S=8, V=1, slots=(2,), seed=5):
                         "valid": torch.rand(M, 1, S, S, generator=g) > 0.3,
                         "K": sc["Ks"][:1].expand(M, 3, 3), "viewmat": sc["viewmats"][:1].expand(M, 4, 4)}
     Hr = len(slots)
-    targets = {"cur": images(R * V),
+    targets = {"cur": {**images(R * V), "gauss_depth": torch.rand(R, 2, 3, 5, generator=g),  # bar D_t's targets
+                       "gauss_valid": torch.rand(R, 2, 3, 5, generator=g) > 0.3},
                "fut": {**images(R * Hr * V), "slot": torch.tensor(slots),
                        "horizon_valid": torch.ones(R, Hr, dtype=torch.bool),
                        "flow": torch.randn(R, Hr, N, 3, generator=g) * 0.01,
@@ -1413,6 +1414,23 @@ def test_current_loss_renders_each_view_of_the_shared_world():
     assert float(losses.current_loss(world, perfect, losses.LossWeights())[1]["depth"]) < 1e-6
 
 
+def test_depth_map_term_supervises_every_views_decoded_depth():
+    """bar D_t (eq:gaussian_attributes) is compared with the depth at each Gaussian's pixel, for every view,
+    rendered or not: L1 in metres over the valid cells only, by hand."""
+    world, targets = fake_world(R=1, V=1)
+    world["depth"].requires_grad_(True)
+    tgt, valid = targets["cur"], targets["cur"]["gauss_valid"]
+    tgt["gauss_depth"] = world["depth"].detach() + 0.03
+    _, terms, _ = losses.current_loss(world, tgt, losses.LossWeights())
+    assert abs(terms["depth_map"].item() - 0.03) < 1e-6
+    tgt["gauss_depth"][~valid] = 100.0                                   # no surface: never read
+    _, terms, _ = losses.current_loss(world, tgt, losses.LossWeights())
+    assert abs(terms["depth_map"].item() - 0.03) < 1e-6
+    terms["depth_map"].backward()
+    assert bool((world["depth"].grad[:, 1][valid[:, 1]] != 0).all())   # the view not rendered is placed too
+    assert bool((world["depth"].grad[~valid] == 0).all())
+
+
 def test_total_loss_weights_every_term_of_the_joint_objective():
     """eq:joint_objective: L = L_act + lambda_cur L_cur + lambda_fut L_fut; L_cur (eq:current_objective) has RGB,
     depth, alpha and the scale regulariser, L_fut (eq:future_objective) RGB, depth, flow and static consistency,
@@ -1421,9 +1439,10 @@ def test_total_loss_weights_every_term_of_the_joint_objective():
     out = {"v": torch.zeros(1, 8, 4), "u": torch.ones(1, 8, 4), "world": world}
     w = losses.LossWeights(cur=0.5, fut=2.0, rgb=1.5, depth=0.7, alpha=0.3, reg=0.2, flow=4.0, stat=3.0)
     loss, t = losses.total_loss(out, targets, w)
-    assert set(t) == {"act", "cur_rgb", "cur_depth", "cur_alpha", "cur_reg", "fut_rgb", "fut_depth", "fut_flow",
-                      "fut_stat"}
-    expect = t["act"] + 0.5 * (1.5 * t["cur_rgb"] + 0.7 * t["cur_depth"] + 0.3 * t["cur_alpha"] + 0.2 * t["cur_reg"]) \
+    assert set(t) == {"act", "cur_rgb", "cur_depth", "cur_depth_map", "cur_alpha", "cur_reg", "fut_rgb", "fut_depth",
+                      "fut_flow", "fut_stat"}
+    cur = 1.5 * t["cur_rgb"] + 0.7 * (t["cur_depth"] + t["cur_depth_map"]) + 0.3 * t["cur_alpha"] + 0.2 * t["cur_reg"]
+    expect = t["act"] + 0.5 * cur \
         + 2.0 * (1.5 * t["fut_rgb"] + 0.7 * t["fut_depth"] + 4.0 * t["fut_flow"] + 3.0 * t["fut_stat"])
     assert t["act"] == 1.0 and abs(float(loss) - expect) < 1e-5
     off, t_off = losses.total_loss(out, targets, dataclasses.replace(w, rgb=0.0))  # the no-rgb ablation

@@ -398,10 +398,13 @@ class Demos:
 
     def world_targets(self, idx, rng, cfg, future):
         """Current targets for idx, and future targets for cfg.render_horizons random slots (eq:future_render),
-        both seen from the same cfg.render_views random views."""
+        both seen from the same cfg.render_views random views; the current targets also hold every view's depth
+        at each Gaussian's pixel (for bar D_t)."""
         A, s = self.arrays, self.arrays["rgb"].shape[2] // self.field
         views = np.sort(rng.choice(A["rgb"].shape[1], cfg.render_views, replace=False))
         targets = {"cur": self.images(idx, views, cfg.render_size)}
+        at_gauss = lambda x: torch.from_numpy(x[idx][:, :, s // 2::s, s // 2::s])  # noqa: E731 (M, V, f, f)
+        targets["cur"].update(gauss_depth=at_gauss(A["depth"]), gauss_valid=at_gauss(A["valid"]))
         if not future:
             return targets
         slot = np.sort(rng.choice(len(self.horizons), cfg.render_horizons, replace=False))
