@@ -32,9 +32,13 @@ def run_expert(env, seed):
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    files = sim.collect(2, seed=123, out_dir=str(tmp_path_factory.mktemp("demos")), verbose=False)
-    return sim.load_demos(files)
+def demo_files(tmp_path_factory):
+    return sim.collect(2, seed=123, out_dir=str(tmp_path_factory.mktemp("demos")), verbose=False)
+
+
+@pytest.fixture(scope="module")
+def demo(demo_files):
+    return sim.load_demos(demo_files)
 
 
 def test_sim_determinism():
@@ -2060,6 +2064,23 @@ def test_gaussian_source_pixels_agree_between_model_and_sim(demo):
     b = model.unproject(torch.from_numpy(depth)[None].double(), torch.from_numpy(K)[None].double(),
                         torch.from_numpy(viewmat)[None].double(), 64)[0]
     assert a.shape == (2, f, f, 3) and np.allclose(a, b.numpy(), atol=1e-5)
+
+
+def test_each_gaussians_decoded_depth_is_compared_with_its_own_pixel(demo_files):
+    """world_targets' bar D_t targets: for every view (one is rendered), the depth of the pixel that the camera ray
+    of each field cell (model.camera_rays, the ray its Gaussian is unprojected along) passes through."""
+    demos, f = train.Demos(demo_files, 8, (2, 4, 6, 8), 16), 16
+    idx = np.array([3, 11])
+    cur = demos.world_targets(idx, np.random.default_rng(0), train.TrainConfig(), future=False)["cur"]
+    assert cur["gauss_depth"].shape == cur["gauss_valid"].shape == (2, 2, f, f) and len(cur["K"]) == 2
+    K, viewmat = (torch.from_numpy(demos.arrays[k][idx]).double() for k in ("K", "viewmat"))
+    origin, direction = model.camera_rays(K, viewmat, f, f, 64)         # (2, 2, f, f, 3), 1 m of camera z
+    R, t = viewmat[:, :, None, None, :3, :3], viewmat[:, :, None, None, :3, 3]
+    pix = (K[:, :, None, None] @ ((R @ (origin + direction)[..., None])[..., 0] + t)[..., None])[..., 0]
+    u, v = (pix[..., 0] / pix[..., 2]).long(), (pix[..., 1] / pix[..., 2]).long()  # (2, 2, f, f) pixel hit
+    b, view = torch.meshgrid(torch.arange(2), torch.arange(2), indexing="ij")
+    depth = torch.from_numpy(demos.arrays["depth"][idx])                # (2, V, 64, 64)
+    assert torch.equal(cur["gauss_depth"], depth[b[..., None, None], view[..., None, None], v, u])
 
 
 class TrueWorldPolicy:
