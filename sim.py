@@ -699,13 +699,17 @@ def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, static_tol=1e-3
     return flow, static
 
 
-def gaussian_flow(arrays, t, th, stride):
-    """scene_flow at the pixel of every pixel-aligned Gaussian, from steps t to th of one demo's arrays (collect).
+def at_gaussians(x, stride):
+    """x (..., H, W) at the pixel of every pixel-aligned Gaussian, (..., H/stride, W/stride): the Gaussian of field
+    cell (i, j) sits at pixel (i*stride + stride//2, j*stride + stride//2), as in model.camera_rays."""
+    return x[..., stride // 2::stride, stride // 2::stride]
 
-    t, th (n,) step indices; the Gaussian of field cell (i, j) sits at pixel (i*stride + stride//2, j*stride +
-    stride//2). Returns flow (n,V,h,w,3) metres, static (n,V,h,w) and supervised (n,V,h,w): valid and on a body.
-    """
-    src = lambda x: x[t][:, :, stride // 2::stride, stride // 2::stride]  # noqa: E731
+
+def gaussian_flow(arrays, t, th, stride):
+    """scene_flow at the pixel of every pixel-aligned Gaussian (at_gaussians), from steps t to th of one demo's
+    arrays (collect). t, th (n,) step indices. Returns flow (n,V,h,w,3) metres, static (n,V,h,w) and supervised
+    (n,V,h,w): valid and on a body."""
+    src = lambda x: at_gaussians(x[t], stride)  # noqa: E731
     flow, static = scene_flow(src(arrays["depth"]), arrays["K"][t], arrays["viewmat"][t], src(arrays["seg"]),
                               src(arrays["valid"]), arrays["poses"][t][:, None], arrays["poses"][th][:, None],
                               stride=stride)

@@ -403,8 +403,8 @@ class Demos:
         A, s = self.arrays, self.arrays["rgb"].shape[2] // self.field
         views = np.sort(rng.choice(A["rgb"].shape[1], cfg.render_views, replace=False))
         targets = {"cur": self.images(idx, views, cfg.render_size)}
-        at_gauss = lambda x: torch.from_numpy(x[idx][:, :, s // 2::s, s // 2::s])  # noqa: E731 (M, V, f, f)
-        targets["cur"].update(gauss_depth=at_gauss(A["depth"]), gauss_valid=at_gauss(A["valid"]))
+        targets["cur"].update({f"gauss_{k}": torch.from_numpy(sim.at_gaussians(A[k][idx], s))  # (M, V, f, f)
+                               for k in ("depth", "valid")})
         if not future:
             return targets
         slot = np.sort(rng.choice(len(self.horizons), cfg.render_horizons, replace=False))
