@@ -50,8 +50,7 @@ class ModelConfig:
     field_size: int = 16            # Gaussians per view side, pixel-aligned with the image
     field_dim: int = 64             # channels C of the Gaussian feature field F^G
     target_readout: bool = False    # the words predict where the named object and plate are (a grounding loss)
-    depth_min: float = 0.05         # metres, lower end of the bounded depth activation
-    depth_max: float = 2.0          # metres, upper end of the bounded depth activation
+    depth_init: float = 1.0         # metres, bar D_t where H_geo's depth output is 0 (a softplus of it)
     scale_log_range: float = 3.0    # Gaussian scale = one field-pixel footprint * exp(+-scale_log_range * tanh(.))
     flow_steps: int = 10            # Euler steps of the flow-matching sampler
     time_beta: tuple = (1.5, 1.0)   # flow time t ~ Beta(a, b) during training (pi0)
@@ -83,8 +82,8 @@ class ModelConfig:
                 raise ValueError(f"{f.name} must be an integer > 0, got {value}")
             if type(value) is float and not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{f.name} must be a finite number > 0, got {value}")
-        if not (self.depth_min < self.depth_max and self.time_eps < 1 and self.min_period < self.max_period):
-            raise ValueError("need depth_min < depth_max, time_eps < 1 and min_period < max_period")
+        if not (self.time_eps < 1 and self.min_period < self.max_period):
+            raise ValueError("need time_eps < 1 and min_period < max_period")
         if len(self.time_beta) != 2 or min(self.time_beta) <= 0 or min(self.horizons) < 1:
             raise ValueError(f"time_beta must be two numbers > 0 and horizons >= 1, got {self.time_beta}, "
                              f"{self.horizons}")
@@ -323,9 +322,12 @@ class GaussianDecoder(nn.Module):
         f_geo = self.geo(field.flatten(0, 1))  # (B*V, C, f, f)
         raw = self.geo_out(f_geo).unflatten(0, (B, V)).permute(0, 1, 3, 4, 2)  # (B, V, f, f, 9)
         d_raw, s_raw, q_raw, o_raw = raw.split([1, 3, 4, 1], -1)
-        depth = cfg.depth_min + (cfg.depth_max - cfg.depth_min) * torch.sigmoid(d_raw[..., 0])  # (B, V, f, f)
+        # softplus: positive, linear far out, no floor above the wrist's nearest cells (about 4 cm); results/README.md
+        depth = F.softplus(d_raw[..., 0] + math.log(math.expm1(cfg.depth_init)))  # (B, V, f, f) metres, > 0
         focal = (K[..., 0, 0] + K[..., 1, 1]) / 2  # (B, V) pixels
-        footprint = depth.detach() * (cfg.image_size / cfg.field_size) / focal[..., None, None]  # (B, V, f, f) m
+        # a field pixel's footprint at that depth; not detached, so a Gaussian that nears its camera shrinks and
+        # covers the same pixels (else L_alpha pulls every Gaussian onto its camera)
+        footprint = depth * (cfg.image_size / cfg.field_size) / focal[..., None, None]  # (B, V, f, f) m
         scales = footprint[..., None] * torch.exp(cfg.scale_log_range * torch.tanh(s_raw))  # (B, V, f, f, 3)
         identity = torch.tensor([1.0, 0.0, 0.0, 0.0], device=raw.device, dtype=raw.dtype)
         quats = F.normalize(q_raw + identity, dim=-1)  # (B, V, f, f, 4) wxyz, identity at init

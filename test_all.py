@@ -1012,7 +1012,7 @@ def test_shapes_every_variant(variant):
     w = out["world"]
     assert w["means"].shape == (B, N, 3) and w["quats"].shape == (B, N, 4) and w["scales"].shape == (B, N, 3)
     assert w["opacities"].shape == (B, N) and w["sh"].shape == (B, N, 4, 3) and w["depth"].shape == (B, V, f, f)
-    assert bool((w["depth"] >= cfg.depth_min).all() and (w["depth"] <= cfg.depth_max).all())
+    assert bool((w["depth"] > 0).all() and w["depth"].isfinite().all())
     assert torch.allclose(w["quats"].norm(dim=-1), torch.ones(B, N), atol=1e-5)
     assert bool((w["opacities"] > 0).all() and (w["opacities"] < 1).all() and (w["scales"] > 0).all())
     if not cfg.has_future:
@@ -1433,6 +1433,27 @@ def test_depth_map_term_supervises_every_views_decoded_depth():
     terms["depth_map"].backward()
     assert bool((world["depth"].grad[:, 1][valid[:, 1]] != 0).all())   # the view not rendered is placed too
     assert bool((world["depth"].grad[~valid] == 0).all())
+
+
+def test_decoded_depth_learns_cells_nearer_than_any_start():
+    """bar D_t is a softplus, with no end where its gradient vanishes: started near 1 m, a map asked for 3 cm
+    (nearer than the wrist's nearest valid cells) gets there under the depth-map L1 alone."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    dec, B, V, f, C = model.GaussianDecoder(cfg), 1, cfg.n_views, cfg.field_size, cfg.field_dim
+    field, img = torch.randn(B, V, C, f, f), torch.randn(B, V, C, f, f)
+    K, viewmat = torch.tensor([[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]]).expand(B, V, 3, 3), torch.eye(4).expand(B, V, 4, 4)
+    opt = torch.optim.Adam(dec.parameters(), lr=3e-3)
+    for _ in range(600):
+        depth = dec(field, img, K, viewmat)["depth"]  # (B, V, f, f) metres
+        opt.zero_grad()
+        (depth - 0.03).abs().mean().backward()
+        opt.step()
+    assert float((depth.detach() - 0.03).abs().mean()) < 2e-3  # a sigmoid from 5 cm to 2 m stops 2 cm short
+    depth = dec(field, img, K, viewmat)["depth"]
+    bias = dec.geo_out.bias
+    grad, = torch.autograd.grad(depth.sum(), bias)
+    assert torch.allclose(grad[0], (1 - torch.exp(-depth)).sum())  # softplus' = 1 - exp(-softplus): > 0, -> 1 far
 
 
 def test_total_loss_weights_every_term_of_the_joint_objective():

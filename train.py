@@ -47,7 +47,7 @@ import splat
 
 BASE_PATH = "results/base/base.pt"
 # SHA-256 of results/base/base.pt, as python train.py --make-base prints it; load_base refuses any other file
-BASE_SHA256 = "063ff82d2a866d546f8e3025dde2f5618e1a47588c656bb92faa3eb9c3cd15e1"
+BASE_SHA256 = "eda008a9fcee2474dee219539d2195dc227b58cc77f72cdb6538ce313e15f1ea"
 AUGMENT = {"crop": 0.95, "rotate_deg": 5.0,                     # agentview only, openpi's crop-resize-rotate
            "brightness": 0.3, "contrast": 0.4, "saturation": 0.5}  # every view
 
@@ -63,7 +63,7 @@ class TrainConfig:
     data_dir: str = ""           # demo cache (git-ignored); default data/demos[_fixed][_<n>tasks], see collect_demos
     camera_jitter: bool = True   # agentview jittered in the demos (sim.CAMERA_JITTER); off: LIBERO's fixed camera
     tasks: int = 4               # the scene's tasks, sim.TASKS[:tasks], chosen by the instruction (evaluation too)
-    steps: int = 2000            # optimiser steps
+    steps: int = 3000            # optimiser steps
     batch_size: int = 32         # samples per optimiser step
     lr: float = 3e-4             # AdamW peak lr of the base's parts, linear warmup then cosine decay to a tenth
     fresh_lr_scale: float = 10.0  # fine-tuning: peak lr (so weight decay) of the parts the base lacks / lr
@@ -112,7 +112,7 @@ TINY = {"from_scratch": True, "episodes": 2, "steps": 4, "batch_size": 4, "warmu
 NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every", "base",
               "base_sha256")
 HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "field_size", "field_dim",
-             "depth_min", "depth_max", "scale_log_range")
+             "depth_init", "scale_log_range")
 TOKENS_ONLY = ("n_state_tokens", "n_pred_tokens", "horizons", "fresh_lr_scale")
 NEW_PARTS = ("world.", "head.")  # names of the parts a pi05 base lacks: the world tokens and the head
 
