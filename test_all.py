@@ -1435,25 +1435,42 @@ def test_depth_map_term_supervises_every_views_decoded_depth():
     assert bool((world["depth"].grad[~valid] == 0).all())
 
 
+def decoder_and_inputs():
+    """A tiny GaussianDecoder and one sample's field, image features and cameras (both views)."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    B, V, f, C = 1, cfg.n_views, cfg.field_size, cfg.field_dim
+    K = torch.tensor([[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]]).expand(B, V, 3, 3)
+    return model.GaussianDecoder(cfg), (torch.randn(B, V, C, f, f), torch.randn(B, V, C, f, f), K,
+                                        torch.eye(4).expand(B, V, 4, 4))
+
+
 def test_decoded_depth_learns_cells_nearer_than_any_start():
     """bar D_t is a softplus, with no end where its gradient vanishes: started near 1 m, a map asked for 3 cm
     (nearer than the wrist's nearest valid cells) gets there under the depth-map L1 alone."""
-    torch.manual_seed(0)
-    cfg = tiny_cfg()
-    dec, B, V, f, C = model.GaussianDecoder(cfg), 1, cfg.n_views, cfg.field_size, cfg.field_dim
-    field, img = torch.randn(B, V, C, f, f), torch.randn(B, V, C, f, f)
-    K, viewmat = torch.tensor([[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]]).expand(B, V, 3, 3), torch.eye(4).expand(B, V, 4, 4)
+    dec, inputs = decoder_and_inputs()
     opt = torch.optim.Adam(dec.parameters(), lr=3e-3)
     for _ in range(600):
-        depth = dec(field, img, K, viewmat)["depth"]  # (B, V, f, f) metres
+        depth = dec(*inputs)["depth"]  # (B, V, f, f) metres
         opt.zero_grad()
         (depth - 0.03).abs().mean().backward()
         opt.step()
     assert float((depth.detach() - 0.03).abs().mean()) < 2e-3  # a sigmoid from 5 cm to 2 m stops 2 cm short
-    depth = dec(field, img, K, viewmat)["depth"]
+    depth = dec(*inputs)["depth"]
     bias = dec.geo_out.bias
     grad, = torch.autograd.grad(depth.sum(), bias)
     assert torch.allclose(grad[0], (1 - torch.exp(-depth)).sum())  # softplus' = 1 - exp(-softplus): > 0, -> 1 far
+
+
+def test_gaussian_scale_is_the_footprint_of_its_depth_gradient_included():
+    """A Gaussian's scale is proportional to its own depth, through the gradient too: one that nears its camera
+    shrinks and covers the same pixels (with the footprint detached, L_alpha pulled Gaussians onto their camera)."""
+    dec, inputs = decoder_and_inputs()
+    w = dec(*inputs)
+    depth = w["depth"].reshape(1, -1)                                    # (B, N) in the Gaussians' order
+    grad, = torch.autograd.grad(w["scales"].sum(), dec.geo_out.bias)
+    # d scale / d bias of the depth channel = scale / depth * softplus' = scale / depth * (1 - exp(-depth))
+    assert torch.allclose(grad[0], (w["scales"].sum(-1) / depth * (1 - torch.exp(-depth))).sum().detach())
 
 
 def test_total_loss_weights_every_term_of_the_joint_objective():
