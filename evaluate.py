@@ -58,11 +58,11 @@ def obs_to_batch(obs, device):
 
 
 class Episode:
-    """One live episode: its seed, level, flow-noise generator, last observation and frames."""
+    """One live episode: its seed, shift strength (0: standard), flow-noise generator, last observation and frames."""
 
-    def __init__(self, env, index, seed, shift, level, record):
-        self.env, self.index, self.seed, self.level = env, index, seed, level
-        self.obs, self.info = env.reset(seed=seed, options={"shift": shift, "level": level or 3})
+    def __init__(self, env, index, seed, shift, strength, record):
+        self.env, self.index, self.seed, self.strength = env, index, seed, strength
+        self.obs, self.info = env.reset(seed=seed, options={"shift": shift, "strength": strength or 1})
         self.task = self.info["task"]
         self.noise = torch.Generator().manual_seed(seed)
         self.frames = [] if record else None
@@ -76,16 +76,17 @@ class Episode:
         return terminated or truncated
 
 
-def run_condition(envs, policy, shift, episodes, seed, levels, exec_steps, videos=0, progress=None):
+def run_condition(envs, policy, shift, episodes, seed, strengths, exec_steps, videos=0, progress=None):
     """Every episode of one condition, up to len(envs) at a time: one batched policy call per chunk for all live
-    episodes (policy None: the scripted expert, one action per call). Returns the Episodes in order."""
+    episodes (policy None: the scripted expert, one action per call); episode i has seed seed + i and strength
+    strengths[i % len(strengths)]. Returns the Episodes in order."""
     queue, live, done = list(range(episodes)), [], []
     device = next(policy.parameters()).device if policy is not None else "cpu"
     while queue or live:
         free = [e for e in envs if all(ep.env is not e for ep in live)]
         while queue and free:
             i = queue.pop(0)
-            live.append(Episode(free.pop(), i, seed + i, shift, levels[i % len(levels)], i < videos))
+            live.append(Episode(free.pop(), i, seed + i, shift, strengths[i % len(strengths)], i < videos))
         if policy is None:
             chunks = [[ep.env.expert_action()] for ep in live]
         else:
@@ -119,31 +120,53 @@ def write_video(path, frames, success, fps=10):
 
 def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos=3, batch=50, progress=True,
              meta=None, tasks=1):
-    """Run `episodes` episodes per shift over `levels`, `batch` at a time, in a scene of `tasks` tasks (as the
-    policy was trained); returns the report dict (also written as JSON, with videos). policy None: the scripted
-    expert. The progress counter rewrites one line on a terminal and prints a whole line per condition elsewhere."""
-    os.makedirs(out_dir, exist_ok=True)
-    size = policy.cfg.image_size if policy is not None else 64
-    envs = [sim.PickPlaceEnv(image_size=size, tasks=tasks) for _ in range(max(1, min(batch, episodes)))]
-    records, tty = [], sys.stdout.isatty()
-    for shift in shifts:
-        lv = [None] if shift == "standard" else list(levels)            # standard has no strength
-        count = lambda d: f"{shift}: {len(d)}/{episodes} episodes, {sum(e.info['success'] for e in d)} successes"
-        show = (lambda d: print("\r" + count(d), end="", flush=True)) if progress and tty else None
-        done = run_condition(envs, policy, shift, episodes, seed, lv, exec_steps, videos, show)
-        for ep in done:
-            records.append({"seed": ep.seed, "shift": shift, "level": ep.level, "task": list(ep.task),
-                            "success": bool(ep.info["success"]), "outcome": ep.info["outcome"], "steps": ep.steps})
-            if ep.frames:
-                write_video(os.path.join(out_dir, f"{shift}_{ep.seed}.mp4"), ep.frames, ep.info["success"])
-        if progress:
-            print("" if tty else count(done), flush=True)
-    for env in envs:
-        env.renderer.close()
+    """Run `episodes` episodes per shift over `levels` (integer strengths), `batch` at a time, in a scene of `tasks`
+    tasks (as the policy was trained); returns the report dict (also written as JSON, with videos). policy None:
+    the scripted expert."""
+    conditions = [(shift, [0] if shift == "standard" else list(levels)) for shift in shifts]
+    records = run_conditions(policy, conditions, episodes, seed, exec_steps, out_dir, videos, batch, progress, tasks)
     report = {**(meta or {}), "episodes": records, "rates": rates(records, shifts), "levels": list(levels),
               "exec_steps": exec_steps, "tasks": tasks}
     write_json(os.path.join(out_dir, "report.json"), report)
     return report
+
+
+def sweep(policy, shift, strengths, episodes, seed, exec_steps, out_dir, videos=0, batch=50, meta=None, tasks=1):
+    """The robustness curve: `episodes` episodes at each strength of `shift`, the same seeds (seed, seed + 1, ...)
+    at every strength, strength 0 being the standard condition. Returns the report (also written as JSON): every
+    episode with its strength, and "rates" per strength."""
+    conditions = [("standard" if s == 0 else shift, [s]) for s in strengths]
+    records = run_conditions(policy, conditions, episodes, seed, exec_steps, out_dir, videos, batch, True, tasks)
+    by = {f"{s:g}": summary([r for r in records if r["strength"] == s]) for s in strengths}
+    report = {**(meta or {}), "sweep": shift, "strengths": list(strengths), "episodes": records, "rates": by,
+              "exec_steps": exec_steps, "tasks": tasks}
+    write_json(os.path.join(out_dir, "report.json"), report)
+    return report
+
+
+def run_conditions(policy, conditions, episodes, seed, exec_steps, out_dir, videos, batch, progress, tasks):
+    """[(shift, strengths)] -> the records of `episodes` episodes each (run_condition), videos written under
+    out_dir. The progress counter rewrites one line on a terminal and prints a whole line per condition elsewhere."""
+    os.makedirs(out_dir, exist_ok=True)
+    size = policy.cfg.image_size if policy is not None else 64
+    envs = [sim.PickPlaceEnv(image_size=size, tasks=tasks) for _ in range(max(1, min(batch, episodes)))]
+    records, tty = [], sys.stdout.isatty()
+    for shift, strengths in conditions:
+        name = shift if len(strengths) > 1 or shift == "standard" else f"{shift} {strengths[0]:g}"
+        count = lambda d: f"{name}: {len(d)}/{episodes} episodes, {sum(e.info['success'] for e in d)} successes"
+        show = (lambda d: print("\r" + count(d), end="", flush=True)) if progress and tty else None
+        done = run_condition(envs, policy, shift, episodes, seed, strengths, exec_steps, videos, show)
+        for ep in done:
+            records.append({"seed": ep.seed, "shift": shift, "strength": ep.strength, "task": list(ep.task),
+                            "success": bool(ep.info["success"]), "outcome": ep.info["outcome"], "steps": ep.steps})
+            if ep.frames:
+                tag = shift if len(strengths) > 1 or shift == "standard" else f"{shift}{ep.strength:g}"
+                write_video(os.path.join(out_dir, f"{tag}_{ep.seed}.mp4"), ep.frames, ep.info["success"])
+        if progress:
+            print("" if tty else count(done), flush=True)
+    for env in envs:
+        env.renderer.close()
+    return records
 
 
 def write_json(path, obj):
@@ -159,14 +182,18 @@ def rates(records, shifts):
     out, pooled = {}, [s for s in shifts if s != "standard"] or shifts
     for shift in [*shifts, "overall"]:
         mine = [r for r in records if r["shift"] in (pooled if shift == "overall" else [shift])]
-        wins = [r["success"] for r in mine]
         by_level = {}
         for r in mine:
-            by_level.setdefault(str(r["level"]), []).append(r["success"])
-        out[shift] = {"success": float(np.mean(wins)), "ci95": list(wilson(sum(wins), len(wins))),
-                      "episodes": len(wins), "levels": {k: float(np.mean(v)) for k, v in sorted(by_level.items())},
-                      "outcomes": {o: sum(r["outcome"] == o for r in mine) for o in sim.OUTCOMES}}
+            by_level.setdefault(f"{r['strength']:g}" if r["shift"] != "standard" else "None", []).append(r["success"])
+        out[shift] = {**summary(mine), "levels": {k: float(np.mean(v)) for k, v in sorted(by_level.items())}}
     return out
+
+
+def summary(records):
+    """Success of some episode records with its Wilson interval, their count and outcome counts."""
+    wins = [r["success"] for r in records]
+    return {"success": float(np.mean(wins)), "ci95": list(wilson(sum(wins), len(wins))), "episodes": len(wins),
+            "outcomes": {o: sum(r["outcome"] == o for r in records) for o in sim.OUTCOMES}}
 
 
 def print_table(report):
@@ -198,6 +225,8 @@ def compare(paths, chart=None):
     way (the ablation table); then standard success per task and the wrong-object-or-plate rate, seeds pooled.
     Writes a bar chart PNG with the Wilson intervals when `chart` is given. Returns the tables as markdown."""
     reports = [json.load(open(p)) for p in paths]
+    if any("sweep" in r for r in reports):
+        return curves(reports, chart)
     protocol = {(tuple(r["levels"]), r["exec_steps"]) for r in reports}
     if len(protocol) > 1:
         raise ValueError(f"reports of different protocols (levels, exec_steps) {sorted(protocol)} cannot be pooled")
@@ -298,9 +327,145 @@ def draw_chart(path, cell, variants, shifts):
         x += cv2.getTextSize(v, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 30
     for p in (0, 0.5, 1):
         cv2.putText(img, f"{int(100 * p)}", (4, y(p) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+    write_png(path, img)
+
+
+def curves(reports, chart=None):
+    """Robustness curves from sweep reports (and, optionally, the decoded world along the same sweep, the
+    world_<shift>.json files of --visualize --sweep): per strength each label's mean success +- standard error over
+    its seeds and the last label minus the first, paired by seed; then per label s50, the strength at which success
+    first falls to half the label's own standard success (linear interpolation between the grid's points; the
+    largest strength when it never does), and the normalised area, the mean of success / standard success over
+    [0, largest strength] (trapezoids), each paired the same way. Writes the chart (and <chart>_world.png with the
+    world) when `chart` is given. Returns the tables as markdown."""
+    world = [r for r in reports if "rows" in r]
+    reports = [r for r in reports if "rows" not in r]
+    grid = {(r.get("sweep"), tuple(r.get("strengths", ()))) for r in reports}
+    if len(grid) > 1 or None in {g[0] for g in grid}:
+        raise ValueError(f"sweep reports of one shift and one grid are needed, got {sorted(grid, key=str)}")
+    (shift, strengths), = grid
+    variants = list(dict.fromkeys(r["run"] for r in reports))
+    runs = {v: {r["train_seed"]: r for r in reports if r["run"] == v} for v in variants}
+    first, last = variants[0], variants[-1]
+    seeds = sorted(set(runs[first]) & set(runs[last]))
+    for k in seeds:                                                      # paired arms ran the same episodes
+        if {e["seed"] for e in runs[first][k]["episodes"]} != {e["seed"] for e in runs[last][k]["episodes"]}:
+            raise ValueError(f"seed {k}: {first!r} and {last!r} ran different episodes; pair them on the same seeds")
+    xs = np.array(strengths, float)
+    success = {v: {k: np.array([r["rates"][f"{x:g}"]["success"] for x in strengths]) for k, r in runs[v].items()}
+               for v in variants}
+    lines = [f"| {shift} strength | " + " | ".join(f"{v} ({len(runs[v])} seeds)" for v in variants)
+             + f" | {last} - {first} (paired, {len(seeds)} seeds) |", "|---" * (len(variants) + 2) + "|"]
+    for i, x in enumerate(strengths):
+        cells = [mean_se([success[v][k][i] for k in runs[v]]) for v in variants]
+        diff = paired([success[last][k][i] - success[first][k][i] for k in seeds])
+        lines.append(f"| {x:g} | " + " | ".join(cells) + f" | {diff} |")
+    measures = {"s50": lambda y: s50(xs, y), "normalised area": lambda y: np.trapezoid(y / y[0], xs) / xs[-1]}
+    lines += ["", "| summary | " + " | ".join(variants) + f" | {last} - {first} (paired) |",
+              "|---" * (len(variants) + 2) + "|"]
+    for name, f in measures.items():
+        value = {v: {k: f(y) for k, y in success[v].items()} for v in variants}
+        cells = [mean_se([value[v][k] for k in runs[v]], 1) for v in variants]
+        diff = mean_se([value[last][k] - value[first][k] for k in seeds], 1, sign=True)
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {diff} |")
+    series = [(v, np.mean(list(success[v].values()), 0), se(list(success[v].values()))) for v in variants]
+    img = draw_curves(xs, series, f"{shift} strength", "success")
+    if chart:
+        write_png(chart, img)
+    if world:
+        table, world_img = world_table(world)
+        lines += table
+        if chart:                                                        # the world beside the success curve
+            write_png(chart.replace(".png", "_world.png"), np.hstack([img, world_img]))
+    return "\n".join(lines)
+
+
+def world_table(world):
+    """The decoded world's errors against strength (world_<shift>.json files), mean +- standard error over seeds:
+    markdown lines, and their chart (each error / its standard value)."""
+    strengths = sorted({r["strength"] for w in world for r in w["rows"]})
+    pick = {"object depth L1 (cm)": ("current", "depth L1 object (cm)"),
+            "table depth L1 (cm)": ("current", "depth L1 table (cm)"),
+            "flow EPE t+2 / no motion's": ("future t+2", None)}
+    value = {m: [] for m in pick}
+    for w in world:
+        for m, (render, key) in pick.items():
+            rows = {r["strength"]: r for r in w["rows"] if r["render"] == render}
+            value[m].append([rows[x][key] if key else rows[x]["flow EPE (cm)"] / rows[x]["no-motion EPE (cm)"]
+                             for x in strengths])
+    lines = ["", f"| {world[0]['sweep']} strength ({len(world)} seeds) | " + " | ".join(pick) + " |",
+             "|---" * (len(pick) + 1) + "|"]
+    for i, x in enumerate(strengths):
+        lines.append(f"| {x:g} | " + " | ".join(mean_se([s[i] for s in value[m]], 1, digits=2) for m in pick) + " |")
+    ratio = {m: np.array(v) / np.array(v)[:, :1] for m, v in value.items()}
+    series = [(m, r.mean(0), se(r)) for m, r in ratio.items()]
+    return lines, draw_curves(np.array(strengths), series, f"{world[0]['sweep']} strength",
+                              "world error / its standard value", top=None)
+
+
+def s50(xs, y):
+    """The strength at which success y (at strengths xs, xs[0] = 0 standard) first falls to half of y[0], by
+    linear interpolation; xs[-1] if it never does."""
+    half = y[0] / 2
+    for i in range(1, len(xs)):
+        if y[i] <= half:
+            return float(xs[i - 1] + (xs[i] - xs[i - 1]) * (y[i - 1] - half) / (y[i - 1] - y[i]))
+    return float(xs[-1])
+
+
+def se(rows):
+    """Standard error over the first axis (0 for one row)."""
+    rows = np.asarray(rows, float)
+    return rows.std(0, ddof=1) / math.sqrt(len(rows)) if len(rows) > 1 else np.zeros(rows.shape[1:])
+
+
+def mean_se(values, scale=100, sign=False, digits=None):
+    """"mean +- standard error" of values (times scale: 100 prints fractions as points)."""
+    v = np.asarray(values, float) * scale
+    d = (1 if scale == 100 else 2) if digits is None else digits
+    mean = f"{v.mean():+.{d}f}" if sign else f"{v.mean():.{d}f}"
+    return mean + (f" +- {float(se(v)):.{d}f}" if len(v) > 1 else "")
+
+
+def draw_curves(xs, series, xlabel, ylabel, top=1.0):
+    """A line chart (OpenCV, BGR image): each series' mean against xs with a +-1 standard error band. series:
+    [(label, mean, se)]; top: the y axis's top (None: the data's)."""
+    import cv2
+    colours = [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170)]  # BGR
+    w, h, left, bottom = 420, 240, 50, 50
+    top = top or float(max((m + e).max() for _, m, e in series)) * 1.1
+    img = np.full((h + bottom + 20, w + left + 20, 3), 255, np.uint8)
+    px = lambda x: int(left + w * (x - xs[0]) / (xs[-1] - xs[0]))  # noqa: E731
+    py = lambda y: int(10 + h - h * y / top)  # noqa: E731
+    cv2.rectangle(img, (left, 10), (left + w, 10 + h), (0, 0, 0), 1)
+    for j, (label, mean, err) in enumerate(series):
+        c = colours[j % len(colours)]
+        band = np.array([[px(x), py(y)] for x, y in zip(xs, mean + err)]
+                        + [[px(x), py(y)] for x, y in zip(xs[::-1], (mean - err)[::-1])], np.int32)
+        layer = img.copy()
+        cv2.fillPoly(layer, [band], tuple(int(0.35 * v + 0.65 * 255) for v in c))
+        img = np.minimum(img, layer)
+        cv2.polylines(img, [np.array([[px(x), py(y)] for x, y in zip(xs, mean)], np.int32)], False, c, 2)
+        cv2.putText(img, label, (left + 10, 28 + 18 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1)
+    for x in xs:
+        cv2.putText(img, f"{x:g}", (px(x) - 8, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+    for y in np.linspace(0, top, 5):
+        cv2.putText(img, f"{y:.2g}", (4, py(y) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+    cv2.putText(img, xlabel, (left + w // 2 - 40, h + 48), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.putText(img, ylabel, (left, h + 64), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (90, 90, 90), 1)
+    return img
+
+
+def write_png(path, img):
+    """A BGR image as PNG, written to a temp file, then renamed (an interrupted run leaves no half picture)."""
+    import cv2
+    ok, data = cv2.imencode(".png", img)
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode the picture {path}")
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    if not cv2.imwrite(path, img):
-        raise RuntimeError(f"OpenCV could not write the chart {path}")
+    with open(path + ".tmp", "wb") as f:
+        f.write(data.tobytes())
+    os.replace(path + ".tmp", path)
 
 
 def world_figure(policy, out_dir, seed=VAL_SEED, t=20):
@@ -330,10 +495,8 @@ def world_figure(policy, out_dir, seed=VAL_SEED, t=20):
     export_world(world, cfg, batch["viewmat"][0, 0], out_dir)
     path = os.path.join(out_dir, "world.png")
     gt = frames[t]["depth"][frames[t]["valid"]]
-    import cv2
-    if not cv2.imwrite(path, np.concatenate([figure_column(name, im, float(gt.min()), float(gt.max()))
-                                             for name, im in columns], 1)):
-        raise RuntimeError(f"OpenCV could not write the figure {path}")
+    lo, hi = float(gt.min()), float(gt.max())
+    write_png(path, np.concatenate([figure_column(name, im, lo, hi) for name, im in columns], 1))
     return path
 
 
@@ -373,17 +536,19 @@ def export_world(world, cfg, viewmat, out_dir):
     return paths
 
 
-def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, data_dir="data/world_val"):
+def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, shift="standard", strength=1, data_dir=None):
     """The decoded world measured on held-out frames: every `every`-th step of expert episodes of validation seeds
-    (fixed camera, cached in data_dir). Each render at full size, both views, against the simulator's image:
-    PSNR (dB) and depth L1 (cm) on object pixels (any body but the world's: gripper, cube, plates) and on table
-    pixels (the world body: table and floor); for residual futures the end-point error (cm) of m * delta_mu
+    (fixed camera, or seen under `shift` at `strength`; cached in data_dir, default data/world_val[_<shift><s>]).
+    Each render at full size, both views, against the simulator's image: PSNR (dB) and depth L1 (cm) on object
+    pixels (any body but the world's: gripper, cube, plates) and on table pixels (the world body: table and
+    floor); for residual futures the end-point error (cm) of m * delta_mu
     against the exact 3D flow on moving Gaussians, next to predicting no motion. Returns rows of a table."""
     cfg = policy.cfg
     if policy.head is None:
         raise ValueError(f"variant {cfg.variant!r} has no World Representation Head to measure")
+    data_dir = data_dir or "data/world_val" + ("" if shift == "standard" else f"_{shift}{strength:g}")
     eps = sim.load_demos(sim.collect(episodes, seed=seed, out_dir=data_dir, image_size=cfg.image_size,
-                                     camera_jitter=False, verbose=False))
+                                     camera_jitter=False, verbose=False, shift=shift, strength=strength))
     s, sums = cfg.image_size // cfg.field_size, {("current", "mse object"): [0.0, 0]}  # current first
     policy = policy.eval()
     for ep in eps:
@@ -444,7 +609,7 @@ def feature_change(policy, shifts=("camera", "light", "background"), episodes=20
     noise = torch.randn(2, episodes, policy.cfg.chunk, policy.cfg.action_dim, generator=gen)  # (2, E, H_a, A)
 
     def encode(shift):
-        obs = [env.reset(seed=seed + i, options={"shift": shift, "level": LEVELS[i % len(LEVELS)]})[0]
+        obs = [env.reset(seed=seed + i, options={"shift": shift, "strength": LEVELS[i % len(LEVELS)]})[0]
                for i in range(episodes)]
         batch = obs_to_batch(obs, device)
         with torch.no_grad():
@@ -468,6 +633,42 @@ def feature_change(policy, shifts=("camera", "light", "background"), episodes=20
     return change
 
 
+def attention_shares(policy, conditions=(("standard", 1), ("camera", 1.5)), episodes=20, seed=VAL_SEED, tasks=1):
+    """What the expert reads: per layer, the share of its action tokens' attention mass on the prefix's image, word,
+    World State (Z^S) and World Prediction (Z^P) tokens and on its own suffix (state and action tokens), averaged
+    over heads, action tokens, the flow steps of one action chunk and the first frames of `episodes` validation
+    seeds, per (shift, strength) condition. The weights are recomputed from each layer's queries and keys as
+    scaled_dot_product_attention forms them. Returns rows of a table."""
+    env, policy, cfg = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval(), policy.cfg
+    device = next(policy.parameters()).device
+    ends = np.cumsum([0, *prefix_groups(cfg).values()])
+    groups = {g: slice(a, b) for g, a, b in zip(prefix_groups(cfg), ends[:-1], ends[1:])}
+    groups["suffix"] = slice(ends[-1], None)
+    rows = []
+    for shift, strength in conditions:
+        obs = [env.reset(seed=seed + i, options={"shift": shift, "strength": strength})[0] for i in range(episodes)]
+        batch, qkv = obs_to_batch(obs, device), []
+        hooks = [b.qkv.register_forward_hook(lambda m, i, out: qkv.append(out)) for b in policy.expert.layers]
+        with torch.no_grad():
+            prefix = policy.encode(batch)
+            noise = torch.randn(episodes, cfg.chunk, cfg.action_dim, generator=torch.Generator().manual_seed(seed))
+            policy.sample_actions(batch, noise.to(device), prefix=prefix)
+        for h in hooks:
+            h.remove()
+        mass = torch.zeros(cfg.n_layers, prefix_tokens(cfg) + 1 + cfg.chunk)
+        for j, out in enumerate(qkv):                                    # flow step j // n_layers, layer j % n_layers
+            q, k, _ = out.unflatten(-1, (3, cfg.n_heads, -1)).permute(2, 0, 3, 1, 4)  # each (B, h, 1 + H_a, hd)
+            keys = torch.cat([prefix.kv[j % cfg.n_layers][0], k], 2)       # (B, h, Lp + 1 + H_a, hd)
+            keep = torch.cat([prefix.mask, torch.ones(episodes, k.shape[2], dtype=torch.bool, device=device)], 1)
+            logits = (q @ keys.transpose(-1, -2) / math.sqrt(q.shape[-1])).masked_fill(~keep[:, None, None], -math.inf)
+            mass[j % cfg.n_layers] += logits.softmax(-1)[:, :, 1:].mean((0, 1, 2)).cpu()  # the action tokens' queries
+        mass /= len(qkv) // cfg.n_layers
+        for layer in range(cfg.n_layers):
+            rows.append({"condition": f"{shift}" + (f" {strength:g}" if shift != "standard" else ""), "layer": layer,
+                         **{g: float(mass[layer, sl].sum()) for g, sl in groups.items()}})
+    return rows
+
+
 def chunk_latency(policies, obs, repeats=30):
     """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm, for each policy;
     the policies take turns, so that load from other processes hits them alike."""
@@ -485,9 +686,15 @@ def chunk_latency(policies, obs, repeats=30):
     return [float(np.median(t)) for t in times]
 
 
+def prefix_groups(cfg):
+    """The prefix's token groups in their order, and their sizes."""
+    world = cfg.has_world_tokens
+    return {"image": cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2, "words": cfg.max_text_len,
+            "Z^S": cfg.n_state_tokens * world, "Z^P": cfg.n_pred_tokens * world}
+
+
 def prefix_tokens(cfg):
-    image = cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2
-    return image + cfg.max_text_len + (cfg.n_state_tokens + cfg.n_pred_tokens) * cfg.has_world_tokens
+    return sum(prefix_groups(cfg).values())
 
 
 def latency(policy, pi05_ckpt):
@@ -578,7 +785,12 @@ def parse_args(argv=None):
                    "(a checkpoint is evaluated on the tasks it was trained on)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per condition, spread over the levels")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help=f"first episode seed (validation: {VAL_SEED})")
-    p.add_argument("--level", type=int, default=None, help="one shift level 1-5 (default: 1-5 pooled)")
+    p.add_argument("--strength", type=float, default=None, help=f"one strength of --shift in (0, {sim.MAX_STRENGTH}] "
+                   "(default: the levels 1-5 pooled)")
+    p.add_argument("--sweep", default=None, metavar="SHIFT", help="the robustness curve of one shift: --episodes at "
+                   "each of --strengths, in one report")
+    p.add_argument("--strengths", default="0,0.5,1,1.5,2,2.5,3", help="the sweep's strengths, comma-separated "
+                   "(0: standard)")
     p.add_argument("--exec-steps", type=int, default=EXEC_STEPS, help="actions executed per predicted chunk")
     p.add_argument("--batch", type=int, default=50, help="episodes stepped together (1: one at a time)")
     p.add_argument("--videos", type=int, default=3, help="MP4s of the first episodes of each condition")
@@ -597,7 +809,19 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.shift != "all" and args.shift not in sim.SHIFTS:
         p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
-    for name, value, lo, hi in (("level", args.level, 1, 5), ("episodes", args.episodes, 1, None),
+    if args.sweep is not None and args.sweep not in sim.SHIFTS[1:]:
+        p.error(f"unknown --sweep shift {args.sweep!r}; valid: {', '.join(sim.SHIFTS[1:])}")
+    if args.strength is not None and args.shift in ("standard", "all"):
+        p.error(f"--strength needs one shift of {', '.join(sim.SHIFTS[1:])}, got --shift {args.shift}")
+    try:
+        args.strengths = [float(x) for x in args.strengths.split(",")]
+    except ValueError:
+        p.error(f"--strengths must be comma-separated numbers, got {args.strengths!r}")
+    if args.strength is not None and not 0 < args.strength <= sim.MAX_STRENGTH:
+        p.error(f"--strength must be in (0, {sim.MAX_STRENGTH}], got {args.strength:g}")
+    if not all(0 <= x <= sim.MAX_STRENGTH for x in args.strengths):
+        p.error(f"--strengths must lie in [0, {sim.MAX_STRENGTH}] (0: standard), got {args.strengths}")
+    for name, value, lo, hi in (("episodes", args.episodes, 1, None),
                                 ("exec-steps", args.exec_steps, 1, None), ("batch", args.batch, 1, None),
                                 ("videos", args.videos, 0, None), ("tasks", args.tasks, 1, len(sim.TASKS))):
         if value is not None and (value < lo or (hi is not None and value > hi)):
@@ -622,13 +846,13 @@ def main(argv=None):
             return 2
         return 0
     torch.set_num_threads(free_cores())
-    levels = LEVELS if args.level is None else (args.level,)
-    shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
-    tag = "world" if args.visualize else f"eval_{args.shift}" + (f"_l{args.level}" if args.level else "")
+    if args.sweep or args.strength:                                      # a curve, or one strength of one shift
+        args.shift, args.strengths = args.sweep or args.shift, args.strengths if args.sweep else [args.strength]
+    tag = "world" if args.visualize else f"sweep_{args.sweep}" if args.sweep else f"eval_{args.shift}" + (
+        f"_s{args.strength:g}" if args.strength else "")
     if args.expert:
-        report = evaluate(None, shifts, args.episodes, args.seed, levels, 1, args.out or os.path.join("runs", "expert",
-                          tag), args.videos, args.batch, meta={"variant": "expert", "run": "expert"}, tasks=args.tasks)
-        print_table(report)
+        out = args.out or os.path.join("runs", "expert", tag)
+        run(None, args, out, meta={"variant": "expert", "run": "expert"}, tasks=args.tasks)
         return 0
     if args.ckpt is None:
         args.ckpt = DEFAULT_CKPT if os.path.exists(DEFAULT_CKPT) else SHIPPED_CKPT
@@ -640,6 +864,14 @@ def main(argv=None):
         policy = model.Policy.from_checkpoint(ckpt)
         if args.exec_steps > policy.cfg.chunk:
             raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk length), got {args.exec_steps}")
+        if args.visualize and args.sweep:                                # the decoded world along the curve
+            rows = [{"strength": x, **r} for x in args.strengths
+                    for r in world_metrics(policy, shift=args.sweep if x else "standard", strength=x or 1)]
+            write_json(os.path.join(out, f"world_{args.sweep}.json"), {"ckpt": args.ckpt, "sweep": args.sweep,
+                                                                       "train_seed": ckpt["train_config"]["seed"],
+                                                                       "rows": rows})
+            print(markdown(rows))
+            return 0
         if args.visualize:
             print("figure:", world_figure(policy, out), "and the decoded Gaussians as .ply files beside it")
             rows = world_metrics(policy)
@@ -652,16 +884,31 @@ def main(argv=None):
     tasks, policy = ckpt["train_config"]["tasks"], policy.deploy().to(args.device)
     if args.probe:
         print(markdown([{"shift": k, **v} for k, v in feature_change(policy, tasks=tasks).items()]))
+        print("\nShare of the expert's attention mass (action tokens' queries):\n")
+        print(markdown(attention_shares(policy, tasks=tasks)))
     elif args.latency:
         latency(policy, args.pi05_ckpt)
     else:
-        t0 = time.perf_counter()
-        report = evaluate(policy, shifts, args.episodes, args.seed, levels, args.exec_steps, out, args.videos,
-                          args.batch, meta=report_meta(ckpt, args.ckpt), tasks=tasks)
-        print_table(report)
-        print(f"report: {os.path.join(out, 'report.json')} ({len(report['episodes'])} episodes in "
-              f"{time.perf_counter() - t0:.0f} s, {args.batch} at a time)")
+        run(policy, args, out, meta=report_meta(ckpt, args.ckpt), tasks=tasks)
     return 0
+
+
+def run(policy, args, out, meta, tasks):
+    """The closed-loop evaluation the command line asks for: the levels pooled per shift, or a sweep of strengths;
+    prints its table."""
+    t0, exec_steps = time.perf_counter(), args.exec_steps if policy is not None else 1
+    if args.sweep or args.strength:
+        report = sweep(policy, args.shift, args.strengths, args.episodes, args.seed, exec_steps, out, args.videos,
+                       args.batch, meta, tasks)
+        print(markdown([{"strength": k, "success": r["success"], "episodes": r["episodes"]}
+                        for k, r in report["rates"].items()]))
+    else:
+        shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
+        report = evaluate(policy, shifts, args.episodes, args.seed, LEVELS, exec_steps, out, args.videos, args.batch,
+                          meta=meta, tasks=tasks)
+        print_table(report)
+    print(f"report: {os.path.join(out, 'report.json')} ({len(report['episodes'])} episodes in "
+          f"{time.perf_counter() - t0:.0f} s, {args.batch} at a time)")
 
 
 if __name__ == "__main__":

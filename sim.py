@@ -2,14 +2,16 @@
 
 A floating parallel-jaw gripper, two graspable objects (a red cube, a blue cylinder) and two plates (pink, green);
 the instruction names the task, one of TASKS: "put the {object} on the {plate}". PickPlaceEnv is a gymnasium-style
-env (reset/step) with RGB-D from two cameras, a scripted expert and the seven LIBERO-Plus style shifts, levels 1-5;
-collect() runs the expert and caches demos with exact supervision (depth, valid mask, per-pixel body segmentation,
-every body's pose), from which scene_flow() computes exact 3D flow.
+env (reset/step) with RGB-D from two cameras, a scripted expert and the seven LIBERO-Plus style shifts, each at
+a strength in (0, 5] (the levels 1-5 are its integers); collect() runs the expert and caches demos with exact
+supervision (depth, valid mask, per-pixel body segmentation, every body's pose), from which scene_flow() computes
+exact 3D flow.
 
 Conventions (../shared/DESIGN.md): metres, seconds, radians; control at 10 Hz; cameras in the OpenCV convention
 (x right, y down, z forward), K in pixels with pixel centres at (j+0.5, i+0.5), viewmat world-to-camera; depth is
 camera-frame z in metres and a pixel with no surface is invalid; quaternions wxyz.
 """
+import math
 import os
 import sys
 import time
@@ -51,12 +53,15 @@ AGENTVIEW = dict(azimuth=-90.0, elevation=50.0, distance=0.62, lookat=(0.0, 0.0,
 # but a fixed camera makes the World State Tokens' ray embedding a constant that any camera shift takes out of
 # distribution. collect(camera_jitter=False) gives LIBERO's fixed camera.
 CAMERA_JITTER = dict(azimuth=3.0, elevation=2.0, distance=0.03)
-# Nominal strength of each shift per level L; a draw is U(0.8, 1.2) x nominal with a random sign.
+# Nominal strength of each shift at strength 1 (scaled by the strength s: level L is s = L); a draw is U(0.8, 1.2) x
+# nominal with a random sign.
 CAMERA_SHIFT = dict(azimuth=15.0, elevation=4.0, farther=0.15, nearer=0.05, pan=0.03, fovy=3.0)  # deg deg x x m deg
 LIGHT_SHIFT = dict(azimuth=15.0, elevation=5.0, diffuse=0.18, ambient=0.22, tint=0.12, fill=0.25)  # deg deg x x x
 NOISE_SHIFT = dict(blur=1.0, motion=2.0, zoom=0.06, fog=0.18, pixel=12.0)  # sigma px, half-length px, zoom, share, std
-LAYOUT_SHIFT = 0.012  # m beyond the training region per level
-ROBOT_SHIFT = 0.03  # m: the gripper starts 0.03 (1 + L) m from home, in a random direction
+LAYOUT_SHIFT = 0.012  # m beyond the training region per unit of strength
+ROBOT_SHIFT = 0.03  # m: the gripper starts 0.03 (1 + s) m from home, in a random direction
+MAX_STRENGTH = 5  # the strongest shift calibrated (level 5)
+DISCRETE = ("language", "background", "layout")  # the shifts with discrete parts (PickPlaceEnv's docstring)
 
 TRAIN_TEMPLATE = "put the {obj} on the {plate}"
 LANGUAGE_TEMPLATES = {  # level: templates (one drawn per episode); level 5 also renames the object and plate
@@ -240,30 +245,35 @@ class PickPlaceEnv:
     read from where the objects ended: success, wrong_plate (the object rests on another plate), wrong_object
     (another object rests on a plate), dropped (the object was lifted 2 cm, then let go elsewhere), timeout.
 
-    Shifts (never in training), level L = 1..5, each named with its LIBERO-Plus counterpart; a draw is U(0.8, 1.2) x
-    the nominal value per level (CAMERA_SHIFT etc.) with a random sign, and a reset that would take the task object
-    or plate out of the agentview (3-pixel margin) is drawn again, which trims the strongest camera and layout draws:
+    Shifts (never in training) at a strength s in (0, 5], each named with its LIBERO-Plus counterpart; the integer
+    strengths are the levels L = 1..5. A magnitude is a draw of U(0.8, 1.2) x s x its nominal value (CAMERA_SHIFT
+    etc.) with a random sign, so a camera, light or noise magnitude at s is s x the same episode's at strength 1.
+    The discrete parts (layout's lures and mode, language's templates, background's kind and which surfaces are
+    tinted) take a level k = floor(s), or floor(s) + 1 with probability s - floor(s), drawn first from the shift's
+    stream only when s is fractional, so an integer s draws exactly its level's values; k = 0 is the training case
+    (no lure, the training template, the plain table). A reset that would take the task object or plate out of
+    the agentview (3-pixel margin) is drawn again, which trims the strongest camera and layout draws:
       camera      (camera viewpoints) the agentview orbits (azimuth, elevation), moves farther or nearer, pans and
                   changes its fov; the wrist camera never moves
-      robot       (robot initial states) the gripper starts 0.03 (1 + L) m from home in a random direction
-                  (training: within +-0.03 m per axis)
+      robot       (robot initial states) the gripper starts 0.03 (1 + s) m from home in a random direction
+                  (training: within +-0.03 m per axis; so s -> 0 is still 0.03 m, not standard)
       language    (language variations) 1 paraphrase, 2 polite, 3 question, 4 irrelevant context, 5 descriptive
                   names of object and plate ("crimson block", "rose dish")
       light       (light conditions) the key light turned and tilted, its diffuse and ambient scaled and tinted; a
-                  second, coloured light from level 4
+                  second, coloured light of 0.25 (s - 3) from s > 3
       background  (background textures) 1-2 table (and floor) tinted, 3 random colours none close to a task colour,
                   4-5 checkers of 0.2 and 0.1 m squares
       noise       (sensor noise, agentview only) one of Gaussian, motion or zoom blur, fog with depth, pixel noise
-      layout      (layout) L confounders as lures in the object region, or the object (and half the time its
-                  plate) moved 0.012 L m beyond its training region; both from level 4
+      layout      (layout) k confounders as lures in the object region, or the object (and half the time its
+                  plate) moved 0.012 s m beyond its training region; both from k = 4
     Calibrated on validation seeds against the fine-tuned pi05 (results/README.md).
     """
 
-    def __init__(self, shift="standard", level=3, image_size=64, camera_jitter=False, tasks=1):
+    def __init__(self, shift="standard", strength=3, image_size=64, camera_jitter=False, tasks=1):
         if not (isinstance(tasks, int) and 1 <= tasks <= len(TASKS)):
             raise ValueError(f"tasks must be an integer in 1..{len(TASKS)} (the scene's TASKS), got {tasks!r}")
         self.size, self.camera_jitter, self.tasks = int(image_size), camera_jitter, TASKS[:tasks]
-        self._configure(shift, level)
+        self._configure(shift, strength)
         self.model = mujoco.MjModel.from_xml_string(_scene_xml())
         self.data = mujoco.MjData(self.model)
         self.renderer = RGBDRenderer(self.model, self.size)
@@ -280,19 +290,21 @@ class PickPlaceEnv:
         self.rng = self.shift_rng = np.random.default_rng(0)
         self.steps, self.corruption = 0, None
 
-    def _configure(self, shift, level):
+    def _configure(self, shift, strength):
         if shift not in SHIFTS:
             raise ValueError(f"unknown shift {shift!r}; valid shifts: {', '.join(SHIFTS)}")
-        if not (isinstance(level, int) and 1 <= level <= 5):
-            raise ValueError(f"level must be an integer in 1..5, got {level!r}")
-        self.shift, self.level = shift, level
+        if isinstance(strength, bool) or not (isinstance(strength, (int, float, np.integer, np.floating))
+                                              and 0 < strength <= MAX_STRENGTH):
+            raise ValueError(f"strength must be a number in (0, {MAX_STRENGTH}] (the levels are 1..{MAX_STRENGTH}), "
+                             f"got {strength!r}")
+        self.shift, self.strength = shift, strength
 
     # ---------------------------------------------------------------- reset: sample a layout and a shift
     def reset(self, seed=None, options=None):
-        """options: {"shift": ..., "level": ...} to change them for this and later episodes, {"task": i} to take
+        """options: {"shift": ..., "strength": ...} to change them for this and later episodes, {"task": i} to take
         TASKS[i] for this episode instead of the seed's draw; seed None: a random one."""
         options, seed = options or {}, seed if seed is not None else int(np.random.default_rng().integers(2**31))
-        self._configure(options.get("shift", self.shift), options.get("level", self.level))
+        self._configure(options.get("shift", self.shift), options.get("strength", self.strength))
         # Four streams: the layout draws from rng, the shift from shift_rng, the training jitter and the task from
         # their own ([seed, 2] is collect's action noise), so a seed gives the same task and layout under every
         # shift and the conditions compare episode by episode.
@@ -307,43 +319,46 @@ class PickPlaceEnv:
             if self._task_visible():
                 break
         else:
-            raise RuntimeError(f"no {self.shift} level {self.level} layout of seed {seed} keeps the task in view")
+            raise RuntimeError(f"no {self.shift} strength {self.strength} layout of seed {seed} keeps the task in view")
         for _ in range(10):                                              # let objects settle on the table
             mujoco.mj_step(self.model, self.data)
         self.steps, self.phase, self.phase_steps, self.lifted = 0, "reach", 0, False
         info = {"success": False, "instruction": self.instruction, "task": self.task, "shift": self.shift,
-                "level": self.level}
+                "strength": self.strength}
         return self._obs(), info
 
     def _sample(self, jitter_rng):
-        m, d, rng, srng, lvl = self.model, self.data, self.rng, self.shift_rng, self.level
+        m, d, rng, srng, strength = self.model, self.data, self.rng, self.shift_rng, self.strength
+        level = math.floor(strength)                                     # of the discrete parts (class docstring)
+        if self.shift in DISCRETE and level != strength:
+            level += int(srng.random() < strength - level)
         mujoco.mj_resetData(m, d)
         for k, v in self.defaults.items():
             getattr(m, k)[:] = v
         m.geom_matid[self.geom["table"]] = self.mat["plain"]
-        self._agentview(jitter_rng, srng, lvl)
+        self._agentview(jitter_rng, srng, strength)
         if self.shift == "light":
-            self._light(srng, lvl)
+            self._light(srng, strength)
         if self.shift == "background":
-            self._background(srng, lvl)
-        self.corruption = self._corruption(srng, lvl) if self.shift == "noise" else None
-        self._place_layout()
+            self._background(srng, strength, level)
+        self.corruption = self._corruption(srng, strength) if self.shift == "noise" else None
+        self._place_layout(level)
         home = GRIPPER_HOME + rng.uniform(-GRIPPER_JITTER, GRIPPER_JITTER, 3)
         if self.shift == "robot":
             direction = srng.normal(size=3)
-            home = GRIPPER_HOME + ROBOT_SHIFT * (1 + lvl) * direction / np.linalg.norm(direction)
+            home = GRIPPER_HOME + ROBOT_SHIFT * (1 + strength) * direction / np.linalg.norm(direction)
         d.qpos[:3] = np.clip(home, [-0.3, -0.3, 0.06], [0.3, 0.3, 0.35])
         d.qpos[3:5] = OPEN_Q
         d.ctrl[:3], d.ctrl[3:5] = d.qpos[:3], OPEN_Q
         mujoco.mj_forward(m, d)
         template, names = TRAIN_TEMPLATE, {}
-        if self.shift == "language":
-            template = srng.choice(LANGUAGE_TEMPLATES[lvl])
-            names = {k: srng.choice(DESCRIPTIONS[k]) for k in self.task} if lvl == 5 else {}
+        if self.shift == "language" and level > 0:
+            template = srng.choice(LANGUAGE_TEMPLATES[level])
+            names = {n: srng.choice(DESCRIPTIONS[n]) for n in self.task} if level == 5 else {}
         obj, plate = self.task
         self.instruction = template.format(obj=names.get(obj, obj), plate=names.get(plate, plate))
 
-    def _agentview(self, jitter_rng, srng, lvl):
+    def _agentview(self, jitter_rng, srng, strength):
         """Pose and fov of the agentview: nominal, jittered in training, moved by the camera shift."""
         m, cam = self.model, dict(AGENTVIEW)
         if self.camera_jitter:                                           # training only, see CAMERA_JITTER
@@ -352,37 +367,38 @@ class PickPlaceEnv:
                        distance=cam["distance"] * (1 + j["distance"]))
         if self.shift == "camera":
             s, pan = CAMERA_SHIFT, srng.uniform(0, 2 * np.pi)
-            cam["azimuth"] += _draw(srng, s["azimuth"] * lvl)
-            cam["elevation"] += _draw(srng, s["elevation"] * lvl)
-            far, size = srng.random() < 0.5, abs(_draw(srng, lvl))
+            cam["azimuth"] += _draw(srng, s["azimuth"] * strength)
+            cam["elevation"] += _draw(srng, s["elevation"] * strength)
+            far, size = srng.random() < 0.5, abs(_draw(srng, strength))
             cam["distance"] *= 1 + s["farther"] * size if far else 1 - s["nearer"] * size
-            r = abs(_draw(srng, s["pan"] * lvl))
+            r = abs(_draw(srng, s["pan"] * strength))
             cam["lookat"] = (r * np.cos(pan), r * np.sin(pan), 0.0)
-            cam["fovy"] += _draw(srng, s["fovy"] * lvl)
+            cam["fovy"] += _draw(srng, s["fovy"] * strength)
         m.cam_pos[self.cam_ids[0]], m.cam_quat[self.cam_ids[0]] = look_at(
             cam["azimuth"], cam["elevation"], cam["distance"], cam["lookat"])
         m.cam_fovy[self.cam_ids[0]] = cam["fovy"]
 
-    def _light(self, srng, lvl):
+    def _light(self, srng, strength):
         m, s = self.model, LIGHT_SHIFT
-        az, el = np.radians(_draw(srng, s["azimuth"] * lvl)), np.radians(_draw(srng, s["elevation"] * lvl))
+        az, el = np.radians(_draw(srng, s["azimuth"] * strength)), np.radians(_draw(srng, s["elevation"] * strength))
         x, y, z = m.light_dir[0]
         r, heading = np.hypot(x, y), np.arctan2(y, x) + az
         tilt = np.arctan2(-z, r) + el                                    # the light's angle below the horizon
         m.light_dir[0] = [np.cos(tilt) * np.cos(heading), np.cos(tilt) * np.sin(heading), -np.sin(tilt)]
-        tint = 1 + s["tint"] * lvl * srng.uniform(-1, 1, 3)
-        m.light_diffuse[0] = np.clip(m.light_diffuse[0] * (1 + _draw(srng, s["diffuse"] * lvl)) * tint, 0, 1)
-        m.light_ambient[0] = np.clip(m.light_ambient[0] * (1 + _draw(srng, s["ambient"] * lvl)), 0, 1)
-        if lvl >= 4:                                                     # a second, coloured light
-            m.light_diffuse[1] = s["fill"] * (lvl - 3) * srng.uniform(0.5, 1.0, 3)
+        tint = 1 + s["tint"] * strength * srng.uniform(-1, 1, 3)
+        m.light_diffuse[0] = np.clip(m.light_diffuse[0] * (1 + _draw(srng, s["diffuse"] * strength)) * tint, 0, 1)
+        m.light_ambient[0] = np.clip(m.light_ambient[0] * (1 + _draw(srng, s["ambient"] * strength)), 0, 1)
+        if strength > 3:                                                      # a second, coloured light
+            m.light_diffuse[1] = s["fill"] * (strength - 3) * srng.uniform(0.5, 1.0, 3)
 
-    def _background(self, srng, lvl):
+    def _background(self, srng, strength, level):
         m, table, floor = self.model, self.geom["table"], self.geom["floor"]
-        if lvl <= 2:                                                     # the default table, tinted
-            for g in (table, floor)[:lvl]:
-                m.geom_rgba[g, :3] = np.clip(m.geom_rgba[g, :3] * srng.uniform(1 - 0.2 * lvl, 1 + 0.2 * lvl, 3), 0, 1)
+        if level <= 2:                                                   # the table (level 1), the floor too, tinted
+            tint = 0.2 * strength
+            for g in (table, floor)[:level]:
+                m.geom_rgba[g, :3] = np.clip(m.geom_rgba[g, :3] * srng.uniform(1 - tint, 1 + tint, 3), 0, 1)
             return
-        dark = CHECKERS[lvl][0] if lvl in CHECKERS else 1.0              # the checker's darker squares
+        dark = CHECKERS[level][0] if level in CHECKERS else 1.0          # the checker's darker squares
         scene = [np.array(c.split()[:3], float) for c in [*(o[2] for o in OBJECTS.values()), *PLATES.values()]]
         for g in (table, floor):
             for _ in range(1000):                                        # no colour that camouflages the task
@@ -390,21 +406,21 @@ class PickPlaceEnv:
                 if all(np.linalg.norm(k * c - o) > 0.3 for o in scene for k in (1.0, dark)):
                     break
             m.geom_rgba[g, :3] = c
-        if lvl in CHECKERS:
-            m.geom_matid[table] = self.mat[f"checker{lvl}"]
+        if level in CHECKERS:
+            m.geom_matid[table] = self.mat[f"checker{level}"]
 
-    def _corruption(self, srng, lvl):
+    def _corruption(self, srng, strength):
         kind = str(srng.choice(list(NOISE_SHIFT)))
-        return kind, NOISE_SHIFT[kind] * lvl * srng.uniform(0.8, 1.2), srng.uniform(0, np.pi)
+        return kind, NOISE_SHIFT[kind] * strength * srng.uniform(0.8, 1.2), srng.uniform(0, np.pi)
 
-    def _place_layout(self):
+    def _place_layout(self, level):
         """Objects and plates at random non-overlapping spots of their training regions; under the layout shift
-        lures join the object region and/or the task object (and plate) move beyond theirs."""
-        rng, srng, lvl, placed = self.rng, self.shift_rng, self.level, []
+        `level` lures join the object region and/or the task object (and plate) move beyond theirs."""
+        rng, srng, strength, placed = self.rng, self.shift_rng, self.strength, []
         lures, displaced = 0, False
         if self.shift == "layout":
-            mode = "both" if lvl >= 4 else srng.choice(["lures", "displaced"])
-            lures, displaced = (lvl if mode != "displaced" else 0), mode != "lures"
+            mode = "both" if level >= 4 else srng.choice(["lures", "displaced"])
+            lures, displaced = (level if mode != "displaced" else 0), mode != "lures"
 
         def sample(region, clearance, gen=rng):
             for _ in range(1000):
@@ -416,7 +432,7 @@ class PickPlaceEnv:
 
         regions = {name: PLATE_REGION for name in PLATES} | {name: OBJ_REGION for name in OBJECTS}
         if displaced:                                                    # beyond the training region by d
-            d, (ox, oy), (px, py) = abs(_draw(srng, LAYOUT_SHIFT * lvl)), OBJ_REGION, PLATE_REGION
+            d, (ox, oy), (px, py) = abs(_draw(srng, LAYOUT_SHIFT * strength)), OBJ_REGION, PLATE_REGION
             band = lambda edge, out: (edge + out * d, edge + out * (d + 0.01))[::out]  # noqa: E731  1 cm wide
             regions[self.task[0]] = {"left": (band(ox[0], -1), oy), "right": (band(ox[1], 1), oy),
                                 "front": (ox, band(oy[0], -1)), "gap": (ox, band(oy[1], 1))}[srng.choice(
@@ -607,11 +623,12 @@ def corrupt(rgb, depth, kind, strength, angle, rng):
 
 # -------------------------------------------------------------------- demos with exact supervision targets
 def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_noise=0.004, camera_jitter=True,
-            tasks=1, verbose=True):
+            tasks=1, verbose=True, shift="standard", strength=1):
     """Run the expert (executing its action plus Gaussian noise, storing the clean action, DART style) and cache
     one npz per successful episode (seeds seed, seed+1, ...) under out_dir; returns the episode files. The episode
     of seed s does TASKS[s % tasks], so 50 * tasks episodes give 50 demos a task, as in LIBERO; camera_jitter: the
-    agentview jitters by CAMERA_JITTER (False: LIBERO's fixed camera). Failed expert episodes are skipped, counted.
+    agentview jitters by CAMERA_JITTER (False: LIBERO's fixed camera); shift, strength: the episodes' shift (the
+    decoded world under a shift, evaluate.world_metrics). Failed expert episodes are skipped, counted.
 
     Per step t (T steps): rgb (T,V,H,W,3) uint8, depth (T,V,H,W) float32 m, valid (T,V,H,W) bool, seg (T,V,H,W)
     int16 body id (-1 none), K (T,V,3,3), viewmat (T,V,4,4), state (T,4), action (T,4), poses (T,nbody,7)
@@ -619,9 +636,10 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
     instruction str.
     """
     os.makedirs(out_dir, exist_ok=True)
-    env = PickPlaceEnv("standard", image_size=image_size, camera_jitter=camera_jitter, tasks=tasks)
+    env = PickPlaceEnv(shift, strength, image_size=image_size, camera_jitter=camera_jitter, tasks=tasks)
     files, failed, t0 = [], 0, time.time()
     fmt = f"{DEMO_FORMAT} camera_jitter={int(camera_jitter)} tasks={tasks}"
+    fmt += f" {shift}={strength:g}" if shift != "standard" else ""
     for ep in range(n_episodes):
         path = os.path.join(out_dir, f"ep_{seed + ep:06d}.npz")
         if os.path.exists(path) and _demo_format(path) == fmt:

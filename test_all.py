@@ -171,7 +171,7 @@ def test_training_camera_jitter_moves_the_agentview_only():
 
 @pytest.mark.parametrize("shift", sim.SHIFTS)
 def test_expert_solves_every_shift(shift):
-    env = sim.PickPlaceEnv(shift, level=5)
+    env = sim.PickPlaceEnv(shift, strength=5)
     assert sum(run_expert(env, 2_000_000 + s) for s in range(4)) == 4
 
 
@@ -179,14 +179,14 @@ def test_shifts_change_what_they_claim():
     env = sim.PickPlaceEnv()
     base = env.reset(seed=5)[0]
     for shift in ("camera", "light", "background", "noise"):
-        obs = env.reset(seed=5, options={"shift": shift, "level": 3})[0]
+        obs = env.reset(seed=5, options={"shift": shift, "strength": 3})[0]
         assert np.abs(obs["rgb"][0].astype(int) - base["rgb"][0]).mean() > 2, shift
     cam = env.reset(seed=5, options={"shift": "camera"})[0]
     assert not np.allclose(cam["viewmat"][0], base["viewmat"][0])
     np.testing.assert_allclose(cam["viewmat"][1], base["viewmat"][1], atol=1e-6)  # the wrist camera stays
     noisy = env.reset(seed=5, options={"shift": "noise"})[0]
     np.testing.assert_array_equal(noisy["rgb"][1], base["rgb"][1])      # only the agentview is corrupted
-    robot = env.reset(seed=5, options={"shift": "robot", "level": 5})[0]
+    robot = env.reset(seed=5, options={"shift": "robot", "strength": 5})[0]
     assert np.linalg.norm(robot["state"][:3] - sim.GRIPPER_HOME) > sim.GRIPPER_JITTER * np.sqrt(3)
 
 
@@ -195,14 +195,14 @@ def test_levels_grow_stronger():
     env, seeds = sim.PickPlaceEnv(), range(2_000_000, 2_000_012)
     base = {s: env.reset(seed=s)[0] for s in seeds}
     for shift in ("camera", "light", "background", "noise"):
-        change = [np.mean([np.abs(env.reset(seed=s, options={"shift": shift, "level": lv})[0]["rgb"][0].astype(int)
+        change = [np.mean([np.abs(env.reset(seed=s, options={"shift": shift, "strength": lv})[0]["rgb"][0].astype(int)
                                   - base[s]["rgb"][0]).mean() for s in seeds]) for lv in (1, 5)]
         assert change[1] > 1.5 * change[0], (shift, change)
     on_table = lambda: sum(env.data.xpos[b, 2] > 0 for b in env.confounders)  # noqa: E731
     for lv in range(1, 6):
         counts = []
         for s in seeds:
-            env.reset(seed=s, options={"shift": "layout", "level": lv})
+            env.reset(seed=s, options={"shift": "layout", "strength": lv})
             counts.append(on_table())
         assert set(counts) <= {0, lv} and (lv < 4 or set(counts) == {lv})  # lures, displaced, both from level 4
 
@@ -213,7 +213,7 @@ def test_layout_displacement_grows_with_level_and_stays_reachable():
     for level in (1, 5):
         out = []
         for s in range(2_000_000, 2_000_016):
-            env.reset(seed=s, options={"shift": "layout", "level": level})
+            env.reset(seed=s, options={"shift": "layout", "strength": level})
             for name in sim.TASKS[0]:
                 assert np.all(np.abs(env.data.xpos[env.model.body(name).id, :2]) < 0.28)  # inside the workspace
             x, y = env.data.xpos[env.model.body(sim.TASKS[0][0]).id, :2]
@@ -234,7 +234,7 @@ def test_instructions_fit_the_tokenizer_and_level_5_renames():
                         assert len(words) <= limit, (level, t)
     for names in sim.DESCRIPTIONS.values():
         assert all(set(model.Tokenizer.words(n)) - train_words for n in names)  # every name has a new word
-    env = sim.PickPlaceEnv("language", level=5)
+    env = sim.PickPlaceEnv("language", strength=5)
     said = {env.reset(seed=s)[1]["instruction"] for s in range(12)}
     assert len(said) > 3 and not any("red cube" in x for x in said)
 
@@ -292,11 +292,31 @@ def test_tasks_are_drawn_per_episode_and_named_by_the_instruction(tmp_path):
         assert np.allclose(ep["target"], ep["poses"][:, ids, :3])    # the named object's and plate's positions
     layout = sim.PickPlaceEnv("layout", tasks=4)
     for i in range(100):                         # a displaced body is placed first, into its narrow band
-        layout.reset(seed=evaluate.VAL_SEED + i, options={"level": 1 + i % 5})
+        layout.reset(seed=evaluate.VAL_SEED + i, options={"strength": 1 + i % 5})
     with pytest.raises(ValueError, match="tasks must be an integer in 1..4"):
         sim.PickPlaceEnv(tasks=5)
     with pytest.raises(ValueError, match=r"task must be an integer in 0..1 \(this scene's tasks\), got 2"):
         two.reset(seed=0, options={"task": 2})
+
+
+def test_a_strength_between_levels_scales_its_draws_and_mixes_its_discrete_parts():
+    """An integer strength is its level, float or not; camera magnitudes scale with the strength (fovy's offset at
+    1.5 is 1.5 x the same seed's at 1); layout's lure count at 2.5 is 2 or 3 (or none, displaced), both seen."""
+    env, seeds = sim.PickPlaceEnv(), range(2_000_000, 2_000_012)
+    fovy = lambda s, x: (env.reset(seed=s, options={"shift": "camera", "strength": x}),  # noqa: E731
+                         env.model.cam_fovy[env.cam_ids[0]] - sim.AGENTVIEW["fovy"])[1]
+    scaled = [abs(fovy(s, 1.5) - 1.5 * fovy(s, 1)) < 1e-9 for s in seeds]
+    assert sum(scaled) >= 10                                             # a redraw (task out of view) may differ
+    for shift in ("camera", "layout", "background", "language"):
+        a = env.reset(seed=2_000_003, options={"shift": shift, "strength": 2})[0]
+        b = env.reset(seed=2_000_003, options={"shift": shift, "strength": 2.0})[0]
+        np.testing.assert_array_equal(a["rgb"], b["rgb"])
+        assert a["instruction"] == b["instruction"]
+    counts = set()
+    for s in range(2_000_000, 2_000_030):
+        env.reset(seed=s, options={"shift": "layout", "strength": 2.5})
+        counts.add(sum(env.data.xpos[b, 2] > 0 for b in env.confounders))
+    assert counts <= {0, 2, 3} and {2, 3} <= counts
 
 
 def test_sim_bad_input():
@@ -307,14 +327,16 @@ def test_sim_bad_input():
             env.step(bad)
     with pytest.raises(ValueError, match="standard, camera"):
         sim.PickPlaceEnv("fog")
-    with pytest.raises(ValueError, match="level"):
-        sim.PickPlaceEnv("camera", level=9)
-    with pytest.raises(ValueError, match="level"):
-        env.reset(seed=0, options={"level": 0})
+    with pytest.raises(ValueError, match=r"strength must be a number in \(0, 5\]"):
+        sim.PickPlaceEnv("camera", strength=9)
+    with pytest.raises(ValueError, match="strength"):
+        env.reset(seed=0, options={"strength": 0})
+    with pytest.raises(ValueError, match="strength"):
+        env.reset(seed=0, options={"strength": True})
 
 
 def test_physics_stable_under_random_actions():
-    env = sim.PickPlaceEnv("layout", level=5)
+    env = sim.PickPlaceEnv("layout", strength=5)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     free = [env.model.body(n).id for n in sim.OBJECTS] + env.confounders
@@ -1737,7 +1759,7 @@ def test_evaluate_every_shift_from_the_checkpoint(tiny_run, tmp_path, short_epis
     assert rc == 0 and set(report["rates"]) == {*sim.SHIFTS, "overall"} and report["levels"] == [1, 2, 3, 4, 5]
     eps = report["episodes"]
     assert len(eps) == 2 * len(sim.SHIFTS) and report["rates"]["overall"]["episodes"] == 14  # shifts only
-    assert [e["level"] for e in eps if e["shift"] == "camera"] == [1, 2]   # episode i at level 1 + i % 5
+    assert [e["strength"] for e in eps if e["shift"] == "camera"] == [1, 2]  # episode i at level 1 + i % 5
     assert all(tuple(e["task"]) in sim.TASKS and e["outcome"] in sim.OUTCOMES for e in eps)
     assert all(os.path.getsize(tmp_path / f"{s}_{evaluate.EVAL_SEED}.mp4") > 0 for s in sim.SHIFTS)
 
@@ -1766,9 +1788,9 @@ def test_batched_evaluation_equals_one_episode_at_a_time(tiny_run, short_episode
         envs = [sim.PickPlaceEnv() for _ in range(batch)]
         runs.append(evaluate.run_condition(envs, policy, "camera", 3, evaluate.VAL_SEED, evaluate.LEVELS, 2))
     for a, b in zip(*runs):
-        assert (a.seed, a.level, a.steps, a.info["outcome"]) == (b.seed, b.level, b.steps, b.info["outcome"])
+        assert (a.seed, a.strength, a.steps, a.info["outcome"]) == (b.seed, b.strength, b.steps, b.info["outcome"])
         np.testing.assert_allclose(a.final_state, b.final_state, atol=1e-4)
-    assert [e.level for e in runs[0]] == [1, 2, 3]
+    assert [e.strength for e in runs[0]] == [1, 2, 3]
     assert np.abs(runs[0][0].final_state - runs[0][1].final_state).max() > 1e-3  # the episodes differ
 
 
@@ -1782,6 +1804,29 @@ def test_feature_change_is_zero_without_a_shift_and_positive_with_one(tiny_run):
     assert change["camera"]["path change (cm)"] > 0
 
 
+def test_attention_shares_are_the_weights_the_expert_attends_with(monkeypatch):
+    """attention_shares recomputes each layer's weights from its queries and keys; against the weights formed from
+    the very q, k and mask that scaled_dot_product_attention receives in the expert's layers."""
+    cfg = model.ModelConfig(vocab=VOCAB, n_layers=2)
+    policy, seen, sdpa = model.Policy(cfg).eval(), [], model.F.scaled_dot_product_attention
+    for p in policy.parameters():                                        # non-uniform attention
+        p.data += 0.3 * torch.randn_like(p)
+
+    def recording(q, k, v, attn_mask=None):
+        if q.shape[2] == 1 + cfg.chunk:                                  # the expert's suffix queries
+            w = (q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])).masked_fill(~attn_mask, -math.inf).softmax(-1)
+            seen.append(w[:, :, 1:].mean((0, 1, 2)))
+        return sdpa(q, k, v, attn_mask=attn_mask)
+    monkeypatch.setattr(model.F, "scaled_dot_product_attention", recording)
+    rows = evaluate.attention_shares(policy, conditions=(("standard", 1),), episodes=2)
+    mass = torch.stack(seen).unflatten(0, (-1, cfg.n_layers)).mean(0)    # (layers, keys): mean over flow steps
+    sizes = [*evaluate.prefix_groups(cfg).values(), 1 + cfg.chunk]
+    for layer, row in enumerate(rows):
+        expected = [float(m.sum()) for m in mass[layer].split(sizes)]
+        assert [row[g] for g in ("image", "words", "Z^S", "Z^P", "suffix")] == pytest.approx(expected, abs=1e-5)
+        assert sum(expected) == pytest.approx(1.0, abs=1e-5) and min(expected[2:4]) > 0
+
+
 def test_visualize_and_probe_print_their_tables(tiny_run, tmp_path, monkeypatch, capsys):
     _, out = tiny_run
     monkeypatch.chdir(tmp_path)                                          # the held-out frames' cache: data/world_val
@@ -1790,9 +1835,17 @@ def test_visualize_and_probe_print_their_tables(tiny_run, tmp_path, monkeypatch,
     assert evaluate.main(["--ckpt", ckpt, "--probe"]) == 0
     text = capsys.readouterr().out
     assert "| current |" in text and "| future t+8 |" in text and "| background |" in text
+    assert "| standard | 0 |" in text and "| camera 1.5 | 0 |" in text     # the expert's attention shares
     assert os.path.getsize(tmp_path / "vis" / "world.png") > 1000 and sorted(os.listdir(out)) == before
     rows = json.load(open(tmp_path / "vis" / "world.json"))["rows"]
     assert [r["render"] for r in rows] == ["current"] + [f"future t+{h}" for h in (2, 4, 6, 8)]
+    assert evaluate.main(["--ckpt", ckpt, "--visualize", "--sweep", "camera", "--strengths", "0,2",
+                          "--out", "vis"]) == 0
+    along = json.load(open(tmp_path / "vis" / "world_camera.json"))["rows"]  # the decoded world along the sweep
+    assert [(r["strength"], r["render"]) for r in along][::len(rows)] == [(0, "current"), (2, "current")]
+    views = [sim.load_demos(sorted(glob.glob(f"data/world_val{d}/*.npz"))[:1])[0]["viewmat"][0, 0]
+             for d in ("", "_camera2")]
+    assert not np.allclose(*views)                                        # seen through the shifted camera
     assert evaluate.main(["--ckpt", ckpt, "--visualize"]) == 0                # default: runs/<folder>/world
     assert os.path.exists(tmp_path / "runs" / os.path.basename(out) / "world" / "world.png")
 
@@ -2056,6 +2109,39 @@ def test_wilson_interval():
     lo, hi = evaluate.wilson(45, 50)
     assert abs(lo - 0.786) < 2e-3 and abs(hi - 0.957) < 2e-3              # the textbook values for 45/50
     assert evaluate.wilson(0, 10)[0] == 0.0 and evaluate.wilson(10, 10)[1] == 1.0
+
+
+def test_s50_interpolates_where_success_first_halves():
+    xs = np.array([0, 1, 2, 3])
+    assert evaluate.s50(xs, np.array([0.8, 0.6, 0.2, 0.5])) == pytest.approx(1.5)  # 0.4 between 1 and 2
+    assert evaluate.s50(xs, np.array([0.8, 0.4, 0.1, 0.0])) == pytest.approx(1.0)  # exactly half at a point
+    assert evaluate.s50(xs, np.array([0.8, 0.7, 0.6, 0.5])) == 3.0       # never: the largest strength
+
+
+def test_a_sweep_runs_each_strength_on_the_same_episodes_and_its_curves_pair_by_seed(tiny_run, tmp_path,
+                                                                                      short_episodes, capsys):
+    _, out = tiny_run
+    ckpt = os.path.join(out, "ckpt.pt")
+    for seed in (0, 1):
+        assert evaluate.main(["--ckpt", ckpt, "--sweep", "camera", "--strengths", "0,1.5", "--episodes", "2",
+                              "--seed", str(evaluate.EVAL_SEED + 1000 * seed), "--videos", "0",
+                              "--out", str(tmp_path / f"s{seed}")]) == 0
+    report = json.load(open(tmp_path / "s0" / "report.json"))
+    assert report["sweep"] == "camera" and report["strengths"] == [0, 1.5] and set(report["rates"]) == {"0", "1.5"}
+    assert [(e["shift"], e["strength"], e["seed"] - evaluate.EVAL_SEED) for e in report["episodes"]] == \
+        [("standard", 0, 0), ("standard", 0, 1), ("camera", 1.5, 0), ("camera", 1.5, 1)]
+    assert evaluate.main(["--ckpt", ckpt, "--shift", "camera", "--strength", "1.25", "--episodes", "1", "--videos",
+                          "0", "--out", str(tmp_path / "one")]) == 0
+    assert [e["strength"] for e in json.load(open(tmp_path / "one" / "report.json"))["episodes"]] == [1.25]
+    capsys.readouterr()
+    chart = tmp_path / "curves" / "camera.png"
+    assert evaluate.main(["--compare", str(tmp_path / "s0" / "report.json"), str(tmp_path / "s1" / "report.json"),
+                          "--chart", str(chart)]) == 0
+    text = capsys.readouterr().out
+    assert "| camera strength |" in text and "| s50 |" in text and "| normalised area |" in text
+    assert chart.stat().st_size > 1000
+    mixed = evaluate.main(["--compare", str(tmp_path / "s0" / "report.json"), str(tmp_path / "one" / "report.json")])
+    assert mixed == 2 and "one grid" in capsys.readouterr().err
 
 
 def test_compare_pools_seeds_and_pairs_the_difference_by_seed(tmp_path):
