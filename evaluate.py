@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 import time
 
@@ -224,7 +225,7 @@ def compare(paths, chart=None):
     standard error over the pairs; with three labels or more, every later label minus the first, paired the same
     way (the ablation table); then standard success per task and the wrong-object-or-plate rate, seeds pooled.
     Writes a bar chart PNG with the Wilson intervals when `chart` is given. Returns the tables as markdown."""
-    reports = [json.load(open(p)) for p in paths]
+    reports = [read_report(p) for p in paths]
     if any("sweep" in r for r in reports):
         return curves(reports, chart)
     protocol = {(tuple(r["levels"]), r["exec_steps"]) for r in reports}
@@ -258,6 +259,21 @@ def compare(paths, chart=None):
     if chart:
         draw_chart(chart, cell, variants, shifts)
     return "\n".join(lines)
+
+
+def read_report(path):
+    """A report.json of evaluate (or a world_<shift>.json of --visualize --sweep), or a ValueError naming the file."""
+    try:
+        with open(path) as f:
+            report = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path} is not a readable JSON report ({e})") from e
+    need = ("rows", "sweep") if isinstance(report, dict) and "rows" in report else (
+        "run", "train_seed", "episodes", "rates", "exec_steps", *(() if "sweep" in report else ("levels",)))
+    if not isinstance(report, dict) or any(k not in report for k in need):
+        raise ValueError(f"{path} is not an evaluation report (it lacks {', '.join(need)}); write one with: "
+                         "python evaluate.py --shift all --out <folder>")
+    return report
 
 
 def paired(d):
@@ -774,9 +790,35 @@ def after_training(ckpt_path):
         print("figure:", world_figure(policy, os.path.dirname(ckpt_path)))
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, but a bad flag or value exits 2 with one line (no usage dump); train.py parses with it too."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def check_device(name):
+    """ValueError unless `name` is a device this machine has: cpu, or cuda[:N] where CUDA is present."""
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", name):
+        raise ValueError(f"unknown device {name!r}; valid: cpu, cuda, cuda:<index>")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r}: this machine has no CUDA device; valid here: cpu")
+
+
+def check_out(path):
+    """ValueError unless `path` is, or can be made, a writable folder (creates nothing)."""
+    there = os.path.abspath(path)
+    while not os.path.exists(there):                                     # the nearest part that exists
+        there = os.path.dirname(there)
+    if not os.path.isdir(there):
+        raise ValueError(f"output folder {path}: {there} is a file, not a folder")
+    if not os.access(there, os.W_OK):
+        raise ValueError(f"output folder {path}: {there} cannot be written")
+
+
 def parse_args(argv=None):
     """The command line, checked: a bad value exits 2 with one line naming it and the valid choices."""
-    p = argparse.ArgumentParser(description="Evaluate a trained policy in closed loop.")
+    p = Parser(description="Evaluate a trained policy in closed loop.")
     p.add_argument("--shift", default="standard", help=f"one of {', '.join(sim.SHIFTS)}, or all")
     p.add_argument("--ckpt", default=None, help=f"checkpoint or policy file written by train.py (default "
                    f"{DEFAULT_CKPT}, or the shipped {SHIPPED_CKPT} until python train.py has written it)")
@@ -821,7 +863,7 @@ def parse_args(argv=None):
         p.error(f"--strength must be in (0, {sim.MAX_STRENGTH}], got {args.strength:g}")
     if not all(0 <= x <= sim.MAX_STRENGTH for x in args.strengths):
         p.error(f"--strengths must lie in [0, {sim.MAX_STRENGTH}] (0: standard), got {args.strengths}")
-    for name, value, lo, hi in (("episodes", args.episodes, 1, None),
+    for name, value, lo, hi in (("episodes", args.episodes, 1, None), ("seed", args.seed, 0, None),
                                 ("exec-steps", args.exec_steps, 1, None), ("batch", args.batch, 1, None),
                                 ("videos", args.videos, 0, None), ("tasks", args.tasks, 1, len(sim.TASKS))):
         if value is not None and (value < lo or (hi is not None and value > hi)):
@@ -830,6 +872,11 @@ def parse_args(argv=None):
         p.error("--expert evaluates the scripted expert; --visualize and --latency need a checkpoint")
     if args.tasks != len(sim.TASKS) and not args.expert:
         p.error("--tasks sets the expert's scene; a checkpoint is evaluated on the tasks it was trained on")
+    try:
+        check_device(args.device)
+        check_out(args.out or ".")
+    except ValueError as e:
+        p.error(str(e))
     return args
 
 
@@ -842,7 +889,7 @@ def main(argv=None):
                 raise ValueError(f"no report at {', '.join(missing)}; write one with: python evaluate.py --shift all")
             print(compare(args.compare, args.chart))
         except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
+            print(f"evaluate.py: error: {e}", file=sys.stderr)
             return 2
         return 0
     torch.set_num_threads(free_cores())
@@ -879,7 +926,7 @@ def main(argv=None):
             print(markdown(rows))
             return 0
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
     tasks, policy = ckpt["train_config"]["tasks"], policy.deploy().to(args.device)
     if args.probe:

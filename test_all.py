@@ -7,6 +7,8 @@ import hashlib
 import json
 import math
 import os
+import re
+import shutil
 
 import numpy as np
 import pytest
@@ -2013,6 +2015,110 @@ def test_evaluate_bad_input(tiny_run, tmp_path, capsys):
     with pytest.raises(SystemExit):
         evaluate.main(["--ckpt", os.path.join(out, "ckpt.pt"), "--shift", "fog"])
     assert "standard, camera" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("script, argv, message", [
+    ("evaluate", ["--seed", "-1"], "--seed must be >= 0, got -1"),
+    ("evaluate", ["--out", "{tmp}/file"], "/file is a file, not a folder"),
+    ("evaluate", ["--out", "{tmp}/file/sub"], "/file is a file, not a folder"),
+    ("evaluate", ["--compare", "{tmp}/other.json"], "is not an evaluation report (it lacks run"),
+    ("evaluate", ["--device", "tpu"], "unknown device 'tpu'; valid: cpu, cuda"),
+    ("evaluate", ["--device", "cuda"], "this machine has no CUDA device; valid here: cpu"),
+    ("train", ["--out", "{tmp}/file"], "/file is a file, not a folder"),
+    ("train", ["--out", "{tmp}/file/sub"], "/file is a file, not a folder"),
+    ("train", ["--device", "tpu"], "unknown device 'tpu'; valid: cpu, cuda"),
+    ("train", ["--device", "cuda"], "this machine has no CUDA device; valid here: cpu"),
+    ("train", ["--resume", "--out", "{tmp}/none"], "no checkpoint at"),
+    ("train", ["--base", "{tmp}/cut.pt", "--base-sha256", "{cut}"], "is not a torch file this code reads")])
+def test_every_bad_input_ends_in_one_line_and_writes_nothing(script, argv, message, tmp_path, monkeypatch, capsys):
+    if "cuda" in argv and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    blob = open(train.BASE_PATH, "rb").read()[:100_000]                   # the shipped base, truncated
+    (tmp_path / "cut.pt").write_bytes(blob)
+    (tmp_path / "file").write_text("")
+    (tmp_path / "other.json").write_text('{"levels": 1}')
+    argv = [a.format(tmp=tmp_path, cut=hashlib.sha256(blob).hexdigest()) for a in argv]
+    before = sorted(glob.glob(str(tmp_path / "**"), recursive=True))
+    monkeypatch.chdir(tmp_path)                                          # runs/ and data/ would land here
+    try:
+        code = {"evaluate": evaluate, "train": train}[script].main(argv)
+    except SystemExit as e:
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert sorted(glob.glob(str(tmp_path / "**"), recursive=True)) == before
+
+
+def test_a_finished_run_survives_tiny_and_another_run_into_its_folder(tiny_run, tmp_path, monkeypatch, capsys):
+    data, out = tiny_run
+    shutil.copytree(out, tmp_path / "runs" / "full")
+    monkeypatch.chdir(tmp_path)
+    digest = lambda: {f: hashlib.sha256(open(f, "rb").read()).hexdigest()  # noqa: E731
+                      for f in glob.glob("runs/full/**", recursive=True) if os.path.isfile(f)}
+    kept = digest()
+    train.main(["--tiny", "--data-dir", data, "--eval-episodes", "0"])   # writes runs/tiny
+    assert os.path.exists("runs/tiny/ckpt.pt") and digest() == kept
+    for more in (["--variant", "pi05"], []):                             # another configuration, and the same
+        with pytest.raises(SystemExit) as e:
+            train.main(tiny_args(data, "runs/full", *more))
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and "--resume" in err and "--overwrite" in err and len(err.splitlines()) == 1
+        assert digest() == kept
+    train.main(tiny_args(data, "runs/full", "--variant", "pi05", "--overwrite", "--eval-episodes", "0"))
+    assert model.load_checkpoint("runs/full/ckpt.pt")["run"].startswith("pi05")  # asked for: replaced
+
+
+def test_make_base_writes_its_own_folder_and_the_sha_it_prints_is_accepted(tmp_path, capsys):
+    shipped = hashlib.sha256(open(train.BASE_PATH, "rb").read()).hexdigest()
+    out = tmp_path / "base"
+    flags = ["--make-base", "--tiny", "--n-layers", "2", "--data-dir", str(tmp_path / "demos"), "--out", str(out),
+             "--eval-episodes", "0"]
+    train.main(flags)
+    printed = capsys.readouterr().out
+    assert hashlib.sha256(open(train.BASE_PATH, "rb").read()).hexdigest() == shipped == train.BASE_SHA256
+    sha = re.search(r"--base-sha256 (\w+)", printed).group(1)
+    assert f"--base {out / 'base.pt'}" in printed and train.load_base(str(out / "base.pt"), sha)["command"]
+    with pytest.raises(SystemExit) as e:                                  # not again over itself, unasked
+        train.main([*flags, "--base", str(out / "base.pt")])
+    assert e.value.code == 2 and "already exists" in capsys.readouterr().err
+
+
+def _write(kind, path, version, ckpt):
+    """Write file `kind` at path with the given version through the writer the product uses for it."""
+    if kind == "checkpoint":
+        train.save_checkpoint(path, step=version)
+    elif kind == "policy":
+        train.write_policy(ckpt, path, note=version)
+    elif kind in ("report", "world.json"):
+        evaluate.write_json(path, {"version": version})
+    elif kind == "figure":
+        evaluate.write_png(path, np.full((4, 4, 3), version, np.uint8))
+    elif kind == "ply":
+        n = torch.ones(2, 1, dtype=torch.float64)
+        splat.write_ply(path, n * version, n.repeat(1, 4), n.repeat(1, 3) / 10, n[:, 0] / 2, n.repeat(1, 3) / 2)
+    else:                                                                # a demo: one expert episode
+        sim.collect(1, seed=version, out_dir=os.path.dirname(path), verbose=False)
+
+
+@pytest.mark.parametrize("kind", ["checkpoint", "policy", "report", "figure", "ply", "demo", "world.json"])
+def test_a_write_cut_off_before_its_rename_leaves_the_previous_file(kind, tiny_run, tmp_path, monkeypatch):
+    """Every file the two commands write goes to a temp file, then os.replace: a process killed while writing
+    (here, cut off at the rename) leaves the previous complete file, or none."""
+    ckpt = os.path.join(tiny_run[1], "ckpt.pt")
+    path = str(tmp_path / ("ep_000001.npz" if kind == "demo" else f"file.{kind}"))
+    if kind != "demo":
+        _write(kind, path, 1, ckpt)
+    before = open(path, "rb").read() if os.path.exists(path) else None
+
+    def killed(*args):
+        raise KeyboardInterrupt("killed")
+    monkeypatch.setattr(os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        _write(kind, path, 2 if kind != "demo" else 1, ckpt)
+    assert (open(path, "rb").read() if os.path.exists(path) else None) == before
+    monkeypatch.undo()
+    _write(kind, path, 2 if kind != "demo" else 1, ckpt)                 # and the next write completes
+    assert os.path.exists(path) and open(path, "rb").read() != before
 
 
 def test_a_checkpoint_that_would_run_code_is_refused(tiny_run, tmp_path, capsys):

@@ -10,8 +10,9 @@ The paper's protocol has two stages, and one training loop (`train`) serves both
 
 A run collects expert demos into data/ if they are missing (sim.collect), loads the base (load_base), trains
 (train_step renders a subset of the batch, the horizons and the views each step: the world terms stay exact, just
-subsampled), checkpoints atomically to runs/<variant>/ckpt.pt (--resume continues it), then evaluates the deployed
-policy briefly and writes the decoded-world figure (evaluate.after_training).
+subsampled), checkpoints atomically to runs/<variant>/ckpt.pt (--resume continues it; a folder that holds another
+run is refused unless --overwrite, preflight), then evaluates the deployed policy briefly and writes the
+decoded-world figure (evaluate.after_training).
 
 Every field of TrainConfig, model.ModelConfig and losses.LossWeights (as --lambda-<term>) is a flag:
 
@@ -99,6 +100,8 @@ class TrainConfig:
         for name in ("lr", "fresh_lr_scale", "grad_clip"):
             if not 0 < getattr(self, name) < math.inf:
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)}")
+        if self.device:
+            evaluate.check_device(self.device)
 
 
 # Stage 1, `--make-base`: the pi05 architecture from random weights, with the grounding read-out (a stand-in for
@@ -107,7 +110,7 @@ class TrainConfig:
 BASE = {"variant": "pi05", "from_scratch": True, "target_readout": True, "episodes": 800, "data_seed": 500_000,
         "steps": 12000, "lr": 1e-3, "warmup": 200, "eval_episodes": 0, "out": "runs/base"}
 TINY = {"from_scratch": True, "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2,
-        "render_horizons": 2, "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0,  # TrainConfig
+        "render_horizons": 2, "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0, "out": "runs/tiny",  # TrainConfig
         "d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # model.ModelConfig
 NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every", "base",
               "base_sha256")
@@ -490,8 +493,13 @@ def load_base(path, sha256):
     got = hashlib.sha256(data).hexdigest()
     if got != sha256:
         raise ValueError(f"base {path} has SHA-256 {got[:16]}.., not the recorded {sha256[:16] or '(none)'}..: "
-                         f"changed or truncated; restore it from git or re-make it: {REMAKE_BASE}")
-    base = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+                         f"changed or truncated; restore it (git checkout -- {BASE_PATH}), or re-make one "
+                         f"({REMAKE_BASE}) and pass the --base and --base-sha256 it prints")
+    try:
+        base = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as e:                                               # torch raises several kinds on a bad file
+        raise ValueError(f"base {path} is not a torch file this code reads ({type(e).__name__}); re-make it: "
+                         f"{REMAKE_BASE}") from e
     if not isinstance(base, dict) or base.get("format") != model.CKPT_FORMAT \
             or set(base["model_config"]) != {f.name for f in fields(model.ModelConfig)}:
         raise ValueError(f"base {path} was made by other code (its format or model settings differ from this "
@@ -603,11 +611,6 @@ def bench(cfg, weights, model_fields, variants, steps=20):
 
 
 # ------------------------------------------------------------------ command line: one flag per dataclass field
-class Parser(argparse.ArgumentParser):
-    def error(self, message):                                            # one line and exit 2, no usage dump
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def field_help(cls):
     """{field: its trailing comment} read from the dataclass's source: the comments are the documentation."""
     return dict(re.findall(r"^\s+(\w+): [^#\n]*#\s*(.*)$", inspect.getsource(cls), re.M))
@@ -620,7 +623,7 @@ CONFIGS = ((TrainConfig, "", ()), (model.ModelConfig, "", ("variant", "deployed"
 def parse_args(argv=None):
     """(TrainConfig, ModelConfig fields to change, LossWeights, args): defaults, then --make-base, then --tiny,
     then the flags."""
-    p = Parser(description="Train a GaussianDream++ (teaching scale) policy.",
+    p = evaluate.Parser(description="Train a GaussianDream++ (teaching scale) policy.",
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for cls, prefix, skip in CONFIGS:
         group, helps = p.add_argument_group(cls.__name__), field_help(cls)
@@ -634,10 +637,12 @@ def parse_args(argv=None):
             group.add_argument("--" + (prefix + f.name).replace("_", "-"), dest=prefix + f.name,
                                default=argparse.SUPPRESS, help=helps.get(f.name, "").replace("%", "%%"), **kw)
     p.add_argument("--make-base", action="store_true", help="stage 1: train the base with the preset " + ", ".join(
-        f"{k}={v}" for k, v in BASE.items()) + ", then write --base (flags given still win)")
+        f"{k}={v}" for k, v in BASE.items()) + ", then write it as <out>/base.pt, or --base if given (flags given "
+        "still win)")
     p.add_argument("--tiny", action="store_true", help="the smoke preset: " + ", ".join(
         f"{k}={v}" for k, v in TINY.items()) + " (flags given still win)")
     p.add_argument("--resume", action="store_true", help="continue <out>/ckpt.pt as it was configured")
+    p.add_argument("--overwrite", action="store_true", help="replace the run (or base) already in <out>")
     p.add_argument("--bench", action="store_true", help="parameters and ms per training step of every variant")
     args = vars(p.parse_args(argv))
     args = {k: tuple(v) if isinstance(v, list) else v for k, v in args.items()}  # tuple fields (nargs="+")
@@ -659,24 +664,53 @@ def main(argv=None):
     if args["bench"]:
         bench(cfg, weights, model_fields, model.VARIANTS)
         return
-    base = None
-    if not (cfg.from_scratch or args["resume"]):                         # refused before any demo is collected
-        try:
-            base = load_base(cfg.base, cfg.base_sha256)
-            fine_tune_config(base, cfg.variant, model_fields)
-        except (FileNotFoundError, ValueError) as e:
-            print(f"train.py: error: {e}", file=sys.stderr)             # one line, exit 2 like a bad flag
-            raise SystemExit(2) from e
+    out = cfg.out or os.path.join("runs", cfg.variant)
+    base_out = args.get("base", os.path.join(out, "base.pt")) if args["make_base"] else None
+    try:                                                                 # refused before anything is written
+        base = preflight(cfg, model_fields, out, base_out, args["resume"], args["overwrite"])
+    except (OSError, ValueError) as e:
+        print(f"train.py: error: {e}", file=sys.stderr)                 # one line, exit 2 like a bad flag
+        raise SystemExit(2) from e
     ckpt_path, _ = train(cfg, weights, model_fields, resume=args["resume"], base=base)
     if int(os.environ.get("RANK", "0")) != 0:
         return
     write_policy(ckpt_path, os.path.join(os.path.dirname(ckpt_path), "policy.pt"))  # evaluation weights, to ship
-    if args["make_base"]:
+    if base_out:
         command = "python train.py " + shlex.join(sys.argv[1:] if argv is None else argv)
-        sha = write_policy(ckpt_path, cfg.base, command=command)
-        print(f"base: {cfg.base} ({os.path.getsize(cfg.base) / 2**20:.1f} MB), SHA-256 {sha}; fine-tune from it with "
-              f"--base {cfg.base} --base-sha256 {sha}, or record it as train.BASE_SHA256 to ship it")
+        sha = write_policy(ckpt_path, base_out, command=command)
+        print(f"base: {base_out} ({os.path.getsize(base_out) / 2**20:.1f} MB), SHA-256 {sha}; fine-tune from it with "
+              f"--base {base_out} --base-sha256 {sha}, or copy it to {BASE_PATH} and record it as train.BASE_SHA256 "
+              "to ship it")
     evaluate.after_training(ckpt_path)
+
+
+def preflight(cfg, model_fields, out, base_out, resume, overwrite):
+    """What a run checks before it writes anything: its folder can be written; resuming, that its checkpoint
+    opens; otherwise, that it replaces no run (or base) unless asked to (--overwrite); fine-tuning, the base.
+    Raises OSError or ValueError with the one line to print; returns the base (None from scratch or resuming)."""
+    evaluate.check_out(out)
+    ckpt = os.path.join(out, "ckpt.pt")
+    if resume:
+        model.load_checkpoint(ckpt)
+        return None
+    for path in [ckpt, os.path.join(out, "policy.pt"), *([base_out] if base_out else [])]:
+        if os.path.exists(path) and not overwrite:
+            raise FileExistsError(f"{path} already exists ({describe(path)}); continue that run with --resume, "
+                                  f"write elsewhere with --out, or replace it with --overwrite")
+    if cfg.from_scratch:
+        return None
+    base = load_base(cfg.base, cfg.base_sha256)
+    fine_tune_config(base, cfg.variant, model_fields)
+    return base
+
+
+def describe(path):
+    """A checkpoint's run label and step, for a message."""
+    try:
+        ckpt = model.load_checkpoint(path)
+        return f"{ckpt['run']}, step {ckpt['step']} of {ckpt['train_config']['steps']}"
+    except (OSError, ValueError, KeyError):
+        return "not a checkpoint this code reads"
 
 
 if __name__ == "__main__":
