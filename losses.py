@@ -163,21 +163,21 @@ def action_loss(out):
     return F.mse_loss(out["v"], out["u"])
 
 
-def target_loss(out, target):
-    """L_target (not in the paper): squared error of the read-out positions of the named object and plate
-    against target (B, 2, 3), in decimetres, so that the term starts near 1 like L_act."""
-    return ((out["target"] - target) * 10).pow(2).mean()
+def target_loss(out, positions):
+    """L_target (not in the paper): squared error of the read-out positions out["readout"] of the named object and
+    plate against their true positions (B, 2, 3), in decimetres, so that the term starts near 1 like L_act."""
+    return ((out["readout"] - positions) * 10).pow(2).mean()
 
 
 def total_loss(out, targets, w):
     """L = L_act + lambda_cur L_cur + lambda_fut L_fut (eq:joint_objective). out: the policy's forward dict;
-    targets: {"cur": ..., "fut": ...} for the samples the head decoded ({} without a head), and "target"
+    targets: {"cur": ..., "fut": ...} for the samples the head decoded ({} without a head), and "positions"
     (B, 2, 3) the named object's and plate's world positions when the policy reads them out (target_readout).
     Returns the loss and a dict of float terms for the log ("act", "cur_rgb", ..., "fut_flow", ...)."""
     loss = action_loss(out)
     log = {"act": loss}
-    if out.get("target") is not None:
-        log["target"] = target_loss(out, targets["target"])
+    if out.get("readout") is not None:
+        log["target"] = target_loss(out, targets["positions"])
         loss = loss + w.target * log["target"]
     world = out["world"]
     if world is not None and "cur" in targets:

@@ -200,6 +200,15 @@ class Block(nn.Module):
         return x, kv
 
 
+class Encoded(NamedTuple):
+    """What Backbone.forward returns."""
+    hidden: torch.Tensor  # (B, Lp, d) final hidden states of the prefix
+    kv: list  # per layer (k, v), each (B, h, Lp, hd): what the expert reads
+    mask: torch.Tensor  # (B, Lp) key padding mask, True = attend
+    img_feat: torch.Tensor  # (B, V, c, f, f) f^img, the stem's map at the field's resolution
+    text: torch.Tensor  # (B, d) mean state of the words entering the last layer (the read-out's input), or None
+
+
 class Backbone(nn.Module):
     """The "PaliGemma" prefix encoder (eq:world_backbone). Teaching scale: a small transformer trained from scratch
     stands in for Gemma-2B, a strided conv stem (RGB plus x, y coordinate planes, CoordConv) for SigLIP; fixed 2D
@@ -210,8 +219,8 @@ class Backbone(nn.Module):
         d, c, g = cfg.d_model, cfg.stem_channels, cfg.image_size // 2 ** cfg.stem_layers
         convs = [m for i in range(cfg.stem_layers) for m in (nn.Conv2d(5 if i == 0 else c, c, 3, 2, 1), nn.GELU())]
         self.stem = nn.Sequential(*convs, nn.Conv2d(c, d, 1))  # shared by all views; input RGB + (x, y) planes
-        # f^img for H_app: the map after the convs that bring the image to the field's resolution, one cell per
-        # Gaussian (the tokens are 16 px wide, a cube 4-5 px)
+        # f^img for H_app, one cell per Gaussian (a token is 16 px wide, a cube 4-5 px): fine_end indexes the stem's
+        # layers, where its (stride-2 conv, GELU) pairs have brought the image to the field's resolution
         self.fine_end = 2 * int(math.log2(cfg.image_size // cfg.field_size))
         ramp = torch.linspace(-1, 1, cfg.image_size)
         self.register_buffer("coords", torch.stack(torch.meshgrid(ramp, ramp, indexing="xy")), False)  # (2, H, W)
@@ -223,9 +232,8 @@ class Backbone(nn.Module):
         self.layers = nn.ModuleList(Block(cfg, d, adaptive=False) for _ in range(cfg.n_layers))
         self.norm = nn.RMSNorm(d)
 
-    def forward(self, rgb, ids, text_mask, world=None):
-        """Returns the final hidden states (B, Lp, d), the per-layer K/V, the key mask, f^img (B, V, c, f, f) and
-        the mean state of the words entering the last layer (B, d), whose keys and values the expert reads there."""
+    def forward(self, rgb, ids, text_mask, world=None, read_words=False):
+        """The Encoded prefix; its `text`, the words' mean state entering the last layer, only when read_words."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
         mid = self.stem[:self.fine_end](pix)  # (B*V, c, f, f) f^img
@@ -238,13 +246,13 @@ class Backbone(nn.Module):
             x.append(world)  # (B, N_s + N_p, d)
             mask.append(torch.ones(B, world.shape[1], dtype=torch.bool, device=rgb.device))
         x, mask = torch.cat(x, 1), torch.cat(mask, 1)  # (B, Lp, d), (B, Lp)
-        kv, real = [], text_mask[..., None].to(rgb.dtype)  # (B, L, 1)
+        kv, real, text = [], text_mask[..., None].to(rgb.dtype), None  # real (B, L, 1)
         for i, block in enumerate(self.layers):
-            if i == len(self.layers) - 1:
+            if read_words and i == len(self.layers) - 1:
                 text = (x[:, words] * real).sum(1) / real.sum(1).clamp(min=1)  # (B, d) words entering the last layer
             x, kv_l = block(x, mask)
             kv.append(kv_l)  # bidirectional over the prefix
-        return self.norm(x), kv, mask, mid.unflatten(0, (B, V)), text
+        return Encoded(self.norm(x), kv, mask, mid.unflatten(0, (B, V)), text)
 
 
 class WorldTokens(nn.Module):
@@ -412,7 +420,7 @@ class Prefix(NamedTuple):
     h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05
     img_feat: torch.Tensor  # (B, V, c, f, f) stem features, f^img
     state: torch.Tensor  # (B, S) normalised robot state
-    target: torch.Tensor  # (B, 2, 3) the read-out object and plate positions, metres; None without target_readout
+    readout: torch.Tensor  # (B, 2, 3) the read-out object and plate positions, metres; None without target_readout
 
 
 class Policy(nn.Module):
@@ -463,24 +471,26 @@ class Policy(nn.Module):
         """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache."""
         ids, text_mask = (x.to(obs["rgb"].device) for x in self.tokenizer.encode(obs["instruction"]))
         world = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None
-        h, kv, mask, feat, text = self.backbone(obs["rgb"], ids, text_mask, world)
+        enc = self.backbone(obs["rgb"], ids, text_mask, world, read_words=self.target_head is not None)
+        h = enc.hidden
         n_vl = h.shape[1] - (0 if world is None else world.shape[1])
         h_s = h_p = None
         if world is not None:
             h_s, h_p = h[:, n_vl:].split([self.cfg.n_state_tokens, self.cfg.n_pred_tokens], 1)  # H^S, H^P
         state = (obs["state"] - self.state_mean) / self.state_std  # (B, S)
-        target = None
+        readout = None
         if self.target_head is not None:  # (B, 2, 3) metres; the layer outputs decimetres, unit-scale targets
-            target = self.target_head(text).unflatten(1, (2, 3)) / 10
-        return Prefix(kv, mask, h[:, :n_vl], h_s, h_p, feat, state, target)
+            readout = self.target_head(enc.text).unflatten(1, (2, 3)) / 10
+        return Prefix(enc.kv, enc.mask, h[:, :n_vl], h_s, h_p, enc.img_feat, state, readout)
 
     def velocity(self, prefix, x_t, t):
         """v(x_t, t | prefix), normalised action units. x_t (B, H_a, A), t (B,) -> (B, H_a, A)."""
         return self.expert(prefix.state, x_t, t, prefix.kv, prefix.mask)
 
     def forward(self, batch, noise=None, time=None, world_index=None):
-        """Training forward: flow-matching velocity and target, and (with a head) the decoded worlds of the
-        samples world_index (default all; decoding only the samples that will be rendered saves the head's cost)."""
+        """Training forward: flow-matching velocity v and its target u, the read-out positions (target_readout) and
+        (with a head) the decoded worlds of the samples world_index (default all; decoding only the samples that
+        will be rendered saves the head's cost)."""
         prefix = self.encode(batch)
         actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H_a, A)
         noise = torch.randn_like(actions) if noise is None else noise  # (B, H_a, A)
@@ -495,7 +505,7 @@ class Policy(nn.Module):
         if self.head is not None:
             rows = torch.arange(len(v), device=v.device) if world_index is None else world_index
             world = self.decode_world(prefix, batch, rows)
-        return {"v": v, "u": noise - actions, "world": world, "target": prefix.target}
+        return {"v": v, "u": noise - actions, "world": world, "readout": prefix.readout}
 
     def decode_world(self, prefix, obs, rows):
         """The World Representation Head on the samples `rows` of obs (training only); prefix = encode(obs)."""

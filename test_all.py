@@ -1200,14 +1200,14 @@ def test_target_readout_reads_the_words_and_is_dropped_at_deployment():
     out = policy(dict(obs))
     words = entering[0][:, 32:32 + ids.shape[1]]                         # (B, L, d) the words entering the last layer
     mean = (words * real[..., None]).sum(1) / real.sum(1, keepdim=True)
-    torch.testing.assert_close(policy.target_head(mean).unflatten(1, (2, 3)) / 10, out["target"])
-    assert out["target"].shape == (2, 2, 3)
-    target = torch.rand(2, 2, 3) * 0.2
-    loss, terms = losses.total_loss(out, {"target": target}, losses.LossWeights(target=2.0))
-    assert abs(terms["target"] - float(((out["target"].detach() - target) * 10).pow(2).mean())) < 1e-5
+    torch.testing.assert_close(policy.target_head(mean).unflatten(1, (2, 3)) / 10, out["readout"])
+    assert out["readout"].shape == (2, 2, 3)
+    positions = torch.rand(2, 2, 3) * 0.2
+    loss, terms = losses.total_loss(out, {"positions": positions}, losses.LossWeights(target=2.0))
+    assert abs(terms["target"] - float(((out["readout"].detach() - positions) * 10).pow(2).mean())) < 1e-5
     assert abs(float(loss.detach()) - terms["act"] - 2.0 * terms["target"]) < 1e-4
     policy.zero_grad()
-    ((out["target"] - target) ** 2).sum().backward()
+    ((out["readout"] - positions) ** 2).sum().backward()
     assert policy.backbone.text_emb.weight.grad.abs().sum() > 0 and policy.backbone.stem[0].weight.grad.abs().sum() > 0
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in [*policy.expert.parameters(),
                                                                     *policy.head.parameters()])
@@ -1215,7 +1215,7 @@ def test_target_readout_reads_the_words_and_is_dropped_at_deployment():
         tiny_cfg("pi05", target_readout=True, n_layers=1)
     deployed = policy.deploy()
     assert deployed.target_head is None and not any("target_head" in k for k in deployed.state_dict())
-    assert deployed(dict(obs))["target"] is None
+    assert deployed(dict(obs))["readout"] is None
     noise = torch.randn(2, cfg.chunk, cfg.action_dim)
     assert torch.equal(policy.eval().sample_actions(obs, noise), deployed.sample_actions(obs, noise))
 
@@ -1955,9 +1955,9 @@ def test_nonfinite_loss_stops_and_keeps_checkpoint(tiny_run, tmp_path, monkeypat
     assert model.load_checkpoint(os.path.join(str(tmp_path), "ckpt.pt"))["step"] == 2
 
 
-def _ddp_rank(rank, world, port, cfg, fields_, out):
+def _ddp_rank(rank, n_ranks, port, cfg, fields_, out):
     """One torchrun-style process: the environment torchrun would set, then the unchanged train()."""
-    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(n_ranks), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
     _, policy = train.train(cfg, losses.LossWeights(), fields_)

@@ -121,9 +121,9 @@ NEW_PARTS = ("world.", "head.")  # names of the parts a pi05 base lacks: the wor
 
 
 # ------------------------------------------------------------------ one optimiser step
-def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_size=None, world_rng=None):
+def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_size=None, render_rng=None):
     """One optimiser step on a random batch drawn from `shard` (demo step indices, default all); the head decodes
-    and renders only the first render_batch samples. rng draws the batch and its augmentation, world_rng (default
+    and renders only the first render_batch samples. rng draws the batch and its augmentation, render_rng (default
     rng) the rendered views and horizons, so arms with and without a head can draw the same batches. `policy` may
     be wrapped in DistributedDataParallel."""
     core = getattr(policy, "module", policy)                             # the Policy inside a DDP wrapper
@@ -134,9 +134,9 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
     batch = to_device(demos.policy_batch(idx, rng, cfg.augment, cfg.render_batch), device)
     targets, world_index = {}, None
     if core.cfg.has_head:
-        targets = to_device(demos.world_targets(idx[:keep], world_rng or rng, cfg, core.cfg.has_future), device)
+        targets = to_device(demos.world_targets(idx[:keep], render_rng or rng, cfg, core.cfg.has_future), device)
         world_index = torch.arange(keep, device=device)
-    targets["target"] = batch["target"]
+    targets["positions"] = batch["positions"]
     out = policy(batch, world_index=world_index)
     loss, terms = losses.total_loss(out, targets, weights)
     opt.zero_grad(set_to_none=True)
@@ -162,14 +162,14 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
     """Train one policy; returns (checkpoint path, trained policy). model_fields: ModelConfig fields to change.
     Stage 2 starts from the base (load_base unless given), stage 1 (--from-scratch) from random weights. resume:
     continue <out>/ckpt.pt as it was configured (only steps and device come from cfg). Under torchrun every rank
-    trains on its own shard with batch_size / world_size samples; only rank 0 logs and checkpoints."""
+    trains on its own shard with batch_size / n_ranks samples; only rank 0 logs and checkpoints."""
     ckpt_path = os.path.join(cfg.out or os.path.join("runs", cfg.variant), "ckpt.pt")
     prior = model.load_checkpoint(ckpt_path) if resume else None
     if prior is not None:
         cfg, weights = resumed_config(prior, cfg, ckpt_path)
-    rank, world, device = distributed(cfg)
+    rank, n_ranks, device = distributed(cfg)
     torch.manual_seed(cfg.seed + 100_003 * rank)                         # initialisation; ranks draw apart
-    files = collect_demos(cfg, rank, world)
+    files = collect_demos(cfg, rank, n_ranks)
     if prior is None and not cfg.from_scratch:
         base = base or load_base(cfg.base, cfg.base_sha256)
     mcfg = model_config(cfg, prior, base, files, model_fields or {})
@@ -185,13 +185,13 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
     opt = torch.optim.AdamW(param_groups(policy, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
     streams, step = rng_streams(cfg, rank), 0
     if prior is not None:
-        streams, step = restore(prior, policy, opt, cfg, rank, world, device, streams), prior["step"]
+        streams, step = restore(prior, policy, opt, cfg, rank, n_ranks, device, streams), prior["step"]
         start = f"{ckpt_path} at step {step}"
-    net = wrap_ddp(policy) if world > 1 else policy                      # what train_step calls
+    net = wrap_ddp(policy) if n_ranks > 1 else policy                     # what train_step calls
     ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())  # after DDP's broadcast
     ema.to(device).eval().requires_grad_(False)
     log = print if rank == 0 else (lambda *a, **k: None)
-    log(f"training {run_label(cfg, mcfg, weights)} on {device} x {world}, {torch.get_num_threads()} threads, from "
+    log(f"training {run_label(cfg, mcfg, weights)} on {device} x {n_ranks}, {torch.get_num_threads()} threads, from "
         f"{start}: {len(files)} demos, {policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
     saved, t_log, t_start, start_step = step if prior is not None else None, time.time(), time.time(), step
     while step < cfg.steps:
@@ -200,7 +200,7 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
             group["lr"] = lr_at(step, cfg, group["peak"])
         try:
             loss, terms = train_step(net, opt, demos, cfg, weights, streams["batch"], device,
-                                     np.arange(rank, demos.n, world), cfg.batch_size // world, streams["world"])
+                                     np.arange(rank, demos.n, n_ranks), cfg.batch_size // n_ranks, streams["render"])
         except FloatingPointError as e:
             last = f"{ckpt_path} (step {saved})" if saved is not None else "none yet"
             raise SystemExit(f"training stopped at step {step + 1}: {e}. Last good checkpoint: {last}") from e
@@ -214,7 +214,7 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
             log(f"step {step:5d} | loss {loss.item():.4f} | " + " ".join(f"{k} {v:.4f}" for k, v in terms.items())
                 + f" | {(time.time() - t0) * 1e3:.0f} ms/step | eta {eta / 60:.1f} min", flush=True)
             t_log = time.time()
-    if world > 1:
+    if n_ranks > 1:
         dist.barrier()                                                   # rank 0's checkpoint is complete
         dist.destroy_process_group()
     return ckpt_path, policy
@@ -246,10 +246,10 @@ def update_ema(ema, policy, decay):
 
 def rng_streams(cfg, rank):
     """The run's random streams, apart so that arms with and without a head draw the same batches and flow noise:
-    "batch" (batches, augmentation), "world" (the head's rendered views and horizons) and torch's global stream
+    "batch" (batches, augmentation), "render" (the head's rendered views and horizons) and torch's global stream
     (flow noise and times), seeded here, after the initialisation, so the fresh parameters' draws do not move it."""
     torch.manual_seed(int(np.random.SeedSequence([cfg.seed, rank, 2]).generate_state(1)[0]))
-    return {"batch": np.random.default_rng([cfg.seed, rank, 0]), "world": np.random.default_rng([cfg.seed, rank, 1])}
+    return {"batch": np.random.default_rng([cfg.seed, rank, 0]), "render": np.random.default_rng([cfg.seed, rank, 1])}
 
 
 def checkpoint(cfg, mcfg, weights, policy, ema, opt, step, streams, device):
@@ -258,7 +258,7 @@ def checkpoint(cfg, mcfg, weights, policy, ema, opt, step, streams, device):
     return {"model_config": asdict(mcfg), "train_config": asdict(cfg), "loss_weights": asdict(weights),
             "run": run_label(cfg, mcfg, weights), "model": policy.state_dict(), "ema": ema.state_dict(),
             "optimizer": opt.state_dict(), "step": step,
-            "rng": {"numpy": streams["batch"].bit_generator.state, "world": streams["world"].bit_generator.state,
+            "rng": {"numpy": streams["batch"].bit_generator.state, "render": streams["render"].bit_generator.state,
                     "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None}}
 
@@ -272,34 +272,35 @@ def resumed_config(prior, cfg, ckpt_path):
     return cfg, losses.LossWeights(**prior["loss_weights"])
 
 
-def restore(prior, policy, opt, cfg, rank, world, device, streams):
+def restore(prior, policy, opt, cfg, rank, n_ranks, device, streams):
     """Load a checkpoint's weights and optimiser state; returns the random streams to continue with. One process
     replays its saved streams, so the run goes on as if unbroken; under DDP only rank 0's were saved, so each rank
     starts fresh ones (not a replay of step 0's batches)."""
     policy.load_state_dict(prior["model"])
     opt.load_state_dict(prior["optimizer"])
-    if world > 1:
+    if n_ranks > 1:
         streams = {"batch": np.random.default_rng([cfg.seed, rank, 0, prior["step"]]),
-                   "world": np.random.default_rng([cfg.seed, rank, 1, prior["step"]])}
+                   "render": np.random.default_rng([cfg.seed, rank, 1, prior["step"]])}
         torch.manual_seed(int(streams["batch"].integers(2 ** 62)))
         return streams
-    streams["batch"].bit_generator.state = prior["rng"]["numpy"]
-    streams["world"].bit_generator.state = prior["rng"]["world"]
-    torch.set_rng_state(prior["rng"]["torch"])
-    if device.type == "cuda" and prior["rng"]["cuda"] is not None:
-        torch.cuda.set_rng_state_all(prior["rng"]["cuda"])
+    rng = prior["rng"]
+    streams["batch"].bit_generator.state = rng["numpy"]
+    streams["render"].bit_generator.state = rng["render"] if "render" in rng else rng["world"]  # its name until #47
+    torch.set_rng_state(rng["torch"])
+    if device.type == "cuda" and rng["cuda"] is not None:
+        torch.cuda.set_rng_state_all(rng["cuda"])
     return streams
 
 
 def distributed(cfg):
     """Under torchrun (RANK, WORLD_SIZE, LOCAL_RANK in the environment) join the process group, as nanoGPT does:
-    gloo on CPU, nccl on CUDA, one GPU per local rank. Returns (rank, world size, device)."""
+    gloo on CPU, nccl on CUDA, one GPU per local rank. Returns (rank, number of ranks, device)."""
     device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if cfg.batch_size % world or cfg.render_batch > cfg.batch_size // world:
-        raise ValueError(f"batch_size {cfg.batch_size} must split evenly over the {world} processes, each with at "
+    n_ranks = int(os.environ.get("WORLD_SIZE", "1"))
+    if cfg.batch_size % n_ranks or cfg.render_batch > cfg.batch_size // n_ranks:
+        raise ValueError(f"batch_size {cfg.batch_size} must split evenly over the {n_ranks} processes, each with at "
                          f"least render_batch {cfg.render_batch} samples")
-    if world == 1:
+    if n_ranks == 1:
         return 0, 1, device
     rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
     if device.type == "cuda":
@@ -309,8 +310,8 @@ def distributed(cfg):
         device = torch.device("cuda", local)
         torch.cuda.set_device(device)
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=rank, world_size=world)
-    return rank, world, device
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=rank, world_size=n_ranks)
+    return rank, n_ranks, device
 
 
 def wrap_ddp(policy):
@@ -321,7 +322,7 @@ def wrap_ddp(policy):
 
 
 # ------------------------------------------------------------------ data: demos, batches, world targets
-def collect_demos(cfg, rank=0, world=1, episodes=None):
+def collect_demos(cfg, rank=0, n_ranks=1, episodes=None):
     """The run's demo files, collected if missing (rank 0 first: one writer for the cache). The cache has one
     folder per camera setting and task set, so runs that differ in them never share demos."""
     out_dir = cfg.data_dir or ("data/demos" + ("" if cfg.camera_jitter else "_fixed")
@@ -329,7 +330,7 @@ def collect_demos(cfg, rank=0, world=1, episodes=None):
     collect = lambda: sim.collect(episodes or cfg.episodes, seed=cfg.data_seed, out_dir=out_dir,  # noqa: E731
                                   camera_jitter=cfg.camera_jitter, tasks=cfg.tasks, verbose=rank == 0)
     files = collect() if rank == 0 else None
-    if world > 1:
+    if n_ranks > 1:
         dist.barrier()
     return files if rank == 0 else collect()
 
@@ -381,7 +382,7 @@ class Demos:
         return {"rgb": rgb, "state": torch.from_numpy(A["state"][idx]),
                 "instruction": [self.instructions[i] for i in idx],
                 "K": K, "viewmat": viewmat, "actions": torch.from_numpy(A["action"][steps]),
-                "target": torch.from_numpy(A["target"][idx])}
+                "positions": torch.from_numpy(A["target"][idx])}
 
     def images(self, idx, views, size):
         """Targets of views (Vr,) at render size, flattened to M*Vr images: rgb (M*Vr,3,S,S), depth and valid
