@@ -53,9 +53,9 @@ def wilson(successes, n, z=1.96):
 
 def obs_to_batch(obs, device):
     """Env observations (a list) -> the policy's batch (images float in [0,1], (B,V,3,H,W))."""
-    stack = lambda k: torch.from_numpy(np.stack([o[k] for o in obs])).to(device)  # noqa: E731
-    return {"rgb": stack("rgb").permute(0, 1, 4, 2, 3).float().div(255), "state": stack("state"),
-            "instruction": [o["instruction"] for o in obs], "K": stack("K"), "viewmat": stack("viewmat")}
+    x = {k: torch.from_numpy(np.stack([o[k] for o in obs])).to(device) for k in ("rgb", "state", "K", "viewmat")}
+    return {"rgb": x["rgb"].permute(0, 1, 4, 2, 3).float().div(255), "state": x["state"],
+            "instruction": [o["instruction"] for o in obs], "K": x["K"], "viewmat": x["viewmat"]}
 
 
 class Episode:
@@ -154,9 +154,11 @@ def run_conditions(policy, conditions, episodes, seed, exec_steps, out_dir, vide
     records, tty = [], sys.stdout.isatty()
     for shift, strengths in conditions:
         name = shift if len(strengths) > 1 or shift == "standard" else f"{shift} {strengths[0]:g}"
-        count = lambda d: f"{name}: {len(d)}/{episodes} episodes, {sum(e.info['success'] for e in d)} successes"
-        show = (lambda d: print("\r" + count(d), end="", flush=True)) if progress and tty else None
-        done = run_condition(envs, policy, shift, episodes, seed, strengths, exec_steps, videos, show)
+
+        def show(done):                                                  # the terminal's counter line, rewritten
+            print("\r" + counter(name, done, episodes), end="", flush=True)
+        done = run_condition(envs, policy, shift, episodes, seed, strengths, exec_steps, videos,
+                             show if progress and tty else None)
         for ep in done:
             records.append({"seed": ep.seed, "shift": shift, "strength": ep.strength, "task": list(ep.task),
                             "success": bool(ep.info["success"]), "outcome": ep.info["outcome"], "steps": ep.steps})
@@ -164,10 +166,15 @@ def run_conditions(policy, conditions, episodes, seed, exec_steps, out_dir, vide
                 tag = shift if len(strengths) > 1 or shift == "standard" else f"{shift}{ep.strength:g}"
                 write_video(os.path.join(out_dir, f"{tag}_{ep.seed}.mp4"), ep.frames, ep.info["success"])
         if progress:
-            print("" if tty else count(done), flush=True)
+            print("" if tty else counter(name, done, episodes), flush=True)
     for env in envs:
         env.renderer.close()
     return records
+
+
+def counter(name, done, episodes):
+    """The progress of a condition: its episodes done (Episodes) and their successes."""
+    return f"{name}: {len(done)}/{episodes} episodes, {sum(e.info['success'] for e in done)} successes"
 
 
 def write_json(path, obj):
@@ -248,8 +255,10 @@ def compare(paths, chart=None):
     pairs = {v: sorted(set(by_seed[variants[0]]) & set(by_seed[v])) for v in variants[1:]}
     if len(variants) > 1 and not pairs[variants[-1]]:
         raise ValueError(f"{variants[-1]!r} and {variants[0]!r} share no training seed: nothing to pair")
-    diff = lambda v, s: paired([by_seed[v][k]["rates"][s]["success"] - by_seed[variants[0]][k]["rates"][s]["success"]
-                                for k in pairs[v]])                     # noqa: E731
+
+    def diff(v, s):                                                      # label v minus the first, paired by seed
+        return paired([by_seed[v][k]["rates"][s]["success"] - by_seed[variants[0]][k]["rates"][s]["success"]
+                       for k in pairs[v]])
     lines = main_table(cell, variants, shifts, {v: len(by_seed[v]) for v in variants}, pairs, diff)
     if len(variants) > 2:                        # the ablation table: every label against the first, paired by seed
         lines += ["", f"| minus {variants[0]}, paired by seed | seeds | " + " | ".join(shifts) + " |",
@@ -289,9 +298,8 @@ def main_table(cell, variants, shifts, seeds, pairs, diff):
     """Markdown lines: per condition each label's mean success (Wilson interval, episodes), and the last label
     minus the first, paired by seed."""
     n = len(pairs[variants[-1]]) if len(variants) > 1 else 0
-    plural = lambda k: "s" * (k > 1)                                     # noqa: E731
-    head = "| condition | " + " | ".join(f"{v} ({seeds[v]} seed{plural(seeds[v])})" for v in variants)
-    last = f" | {variants[-1]} - {variants[0]} (paired, {n} seed{plural(n)}) |" if n else " |"
+    head = "| condition | " + " | ".join(f"{v} ({seeds[v]} seed{'s' * (seeds[v] > 1)})" for v in variants)
+    last = f" | {variants[-1]} - {variants[0]} (paired, {n} seed{'s' * (n > 1)}) |" if n else " |"
     lines = [head + last, "|---" * (len(variants) + 1 + bool(n)) + "|"]
     for s in shifts:
         row = [f"{100 * cell[v, s][0]:.1f} ({100 * cell[v, s][1]:.0f}-{100 * cell[v, s][2]:.0f}, n={cell[v, s][3]})"
@@ -307,15 +315,19 @@ def task_table(reports, variants):
                 for v in variants}
     if not all(standard.values()):
         return []
-    rate = lambda k, n: f"{100 * k / n:.0f}% ({k}/{n})" if n else "-"  # noqa: E731
     lines = ["", "| standard, seeds pooled | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
     for t in sim.TASKS:
         hits = [[e["success"] for e in standard[v] if tuple(e["task"]) == t] for v in variants]
         if any(hits):
-            lines.append(f"| {' -> '.join(t)} | " + " | ".join(rate(sum(h), len(h)) for h in hits) + " |")
-    wrong = [rate(sum(e["outcome"] in ("wrong_object", "wrong_plate") for e in standard[v]), len(standard[v]))
+            lines.append(f"| {' -> '.join(t)} | " + " | ".join(share(sum(h), len(h)) for h in hits) + " |")
+    wrong = [share(sum(e["outcome"] in ("wrong_object", "wrong_plate") for e in standard[v]), len(standard[v]))
              for v in variants]
     return lines + ["| wrong object or plate | " + " | ".join(wrong) + " |"]
+
+
+def share(k, n):
+    """k of n as a table cell: "40% (2/5)", "-" for none."""
+    return f"{100 * k / n:.0f}% ({k}/{n})" if n else "-"
 
 
 def draw_chart(path, cell, variants, shifts):
@@ -325,7 +337,9 @@ def draw_chart(path, cell, variants, shifts):
     colours = [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170), (40, 40, 200), (120, 120, 120),
                (30, 180, 200), (140, 90, 20), (160, 160, 0), (40, 70, 140), (190, 100, 220), (0, 0, 0)]  # BGR
     img = np.full((h + 70, 40 + len(shifts) * (len(variants) * bar + gap), 3), 255, np.uint8)
-    y = lambda p: int(h + 10 - h * p)                                    # noqa: E731  success -> pixel row
+
+    def y(p):                                                            # success -> pixel row
+        return int(h + 10 - h * p)
     for i, s in enumerate(shifts):
         x0 = 40 + i * (len(variants) * bar + gap)
         for j, v in enumerate(variants):
@@ -376,11 +390,11 @@ def curves(reports, chart=None):
         cells = [mean_se([success[v][k][i] for k in runs[v]]) for v in variants]
         diff = paired([success[last][k][i] - success[first][k][i] for k in seeds])
         lines.append(f"| {x:g} | " + " | ".join(cells) + f" | {diff} |")
-    measures = {"s50": lambda y: s50(xs, y), "normalised area": lambda y: np.trapezoid(y / y[0], xs) / xs[-1]}
+    measures = {"s50": s50, "normalised area": normalised_area}
     lines += ["", "| summary | " + " | ".join(variants) + f" | {last} - {first} (paired) |",
               "|---" * (len(variants) + 2) + "|"]
     for name, f in measures.items():
-        value = {v: {k: f(y) for k, y in success[v].items()} for v in variants}
+        value = {v: {k: f(xs, y) for k, y in success[v].items()} for v in variants}
         cells = [mean_se([value[v][k] for k in runs[v]], 1) for v in variants]
         diff = mean_se([value[last][k] - value[first][k] for k in seeds], 1, sign=True)
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {diff} |")
@@ -429,6 +443,11 @@ def s50(xs, y):
     return float(xs[-1])
 
 
+def normalised_area(xs, y):
+    """The mean of success / standard success y / y[0] over [0, xs[-1]] (trapezoids)."""
+    return np.trapezoid(y / y[0], xs) / xs[-1]
+
+
 def se(rows):
     """Standard error over the first axis (0 for one row)."""
     rows = np.asarray(rows, float)
@@ -451,8 +470,12 @@ def draw_curves(xs, series, xlabel, ylabel, top=1.0):
     w, h, left, bottom = 420, 240, 50, 50
     top = top or float(max((m + e).max() for _, m, e in series)) * 1.1
     img = np.full((h + bottom + 20, w + left + 20, 3), 255, np.uint8)
-    px = lambda x: int(left + w * (x - xs[0]) / (xs[-1] - xs[0]))  # noqa: E731
-    py = lambda y: int(10 + h - h * y / top)  # noqa: E731
+
+    def px(x):                                                           # data -> pixel column, row
+        return int(left + w * (x - xs[0]) / (xs[-1] - xs[0]))
+
+    def py(y):
+        return int(10 + h - h * y / top)
     cv2.rectangle(img, (left, 10), (left + w, 10 + h), (0, 0, 0), 1)
     for j, (label, mean, err) in enumerate(series):
         c = colours[j % len(colours)]
@@ -494,19 +517,17 @@ def world_figure(policy, out_dir, seed=VAL_SEED, t=20):
     frames = [env.reset(seed=seed)[0]]
     while len(frames) <= t + max(cfg.horizons):
         frames.append(env.step(env.expert_action())[0])
-    cams = lambda o: {"rgb": torch.from_numpy(o["rgb"]).permute(0, 3, 1, 2).float() / 255,  # noqa: E731
-                      "K": torch.from_numpy(o["K"]), "viewmat": torch.from_numpy(o["viewmat"])}
     batch = obs_to_batch([frames[t]], "cpu")
     policy = policy.eval()
     with torch.no_grad():
         world = policy.decode_world(policy.encode(batch), batch, torch.arange(1))
         columns = [("ground truth t", frames[t]), ("current recon.", losses.render(
-            losses.per_view(world, cfg.n_views), cams(frames[t])))]
+            losses.per_view(world, cfg.n_views), seen_from(frames[t])))]
         if cfg.has_future:
             slot, h = len(cfg.horizons) - 1, cfg.horizons[-1]
             future = {k: world["future"][k][:, slot] for k in losses.GAUSS}
             columns += [(f"ground truth t+{h}", frames[t + h]), (f"future pred. t+{h}", losses.render(
-                losses.per_view(future, cfg.n_views), cams(frames[t + h])))]
+                losses.per_view(future, cfg.n_views), seen_from(frames[t + h])))]
     os.makedirs(out_dir, exist_ok=True)
     export_world(world, cfg, batch["viewmat"][0, 0], out_dir)
     path = os.path.join(out_dir, "world.png")
@@ -514,6 +535,12 @@ def world_figure(policy, out_dir, seed=VAL_SEED, t=20):
     lo, hi = float(gt.min()), float(gt.max())
     write_png(path, np.concatenate([figure_column(name, im, lo, hi) for name, im in columns], 1))
     return path
+
+
+def seen_from(obs):
+    """An observation's cameras, with its images for their size, as losses.render takes them."""
+    return {"rgb": torch.from_numpy(obs["rgb"]).permute(0, 3, 1, 2).float() / 255, "K": torch.from_numpy(obs["K"]),
+            "viewmat": torch.from_numpy(obs["viewmat"])}
 
 
 def figure_column(name, im, lo, hi):
@@ -599,15 +626,15 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, shift="standard", 
             for region, mask in (("object", valid & (seg > 0)), ("table", valid & (seg == 0))):
                 _accumulate(sums, (name, "mse " + region), err, mask)
                 _accumulate(sums, (name, "depth " + region), derr, mask)
-    mean = lambda key: sums[key][0] / max(sums[key][1], 1)              # noqa: E731
     rows = []
     for name in dict.fromkeys(k[0] for k in sums):
         row = {"render": name}
         for region in ("object", "table"):
-            row[f"PSNR {region} (dB)"] = -10 * math.log10(max(mean((name, "mse " + region)), 1e-10))
-            row[f"depth L1 {region} (cm)"] = mean((name, "depth " + region))
+            row[f"PSNR {region} (dB)"] = -10 * math.log10(max(_mean(sums, (name, "mse " + region)), 1e-10))
+            row[f"depth L1 {region} (cm)"] = _mean(sums, (name, "depth " + region))
         if (name, "flow") in sums:
-            row["flow EPE (cm)"], row["no-motion EPE (cm)"] = mean((name, "flow")), mean((name, "no motion"))
+            row["flow EPE (cm)"] = _mean(sums, (name, "flow"))
+            row["no-motion EPE (cm)"] = _mean(sums, (name, "no motion"))
         rows.append(row)
     return rows
 
@@ -637,8 +664,12 @@ def feature_change(policy, shifts=("camera", "light", "background"), episodes=20
 
     batch0, p0 = encode("standard")
     base = path(batch0, p0)
-    rel = lambda a, b: float(((a - b).norm(dim=1) / b.norm(dim=1)).mean())  # noqa: E731
-    cm = lambda x: float((x - base).norm(dim=1).mean() * 100)  # noqa: E731
+
+    def rel(a, b):                                                       # mean |a - b| / |b| over the episodes
+        return float(((a - b).norm(dim=1) / b.norm(dim=1)).mean())
+
+    def cm(x):                                                           # mean distance from base, cm
+        return float((x - base).norm(dim=1).mean() * 100)
     change = {}
     for shift in shifts:
         batch, p = encode(shift)
@@ -689,7 +720,11 @@ def chunk_latency(policies, obs, repeats=30):
     """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm, for each policy;
     the policies take turns, so that load from other processes hits them alike."""
     device = next(policies[0].parameters()).device
-    batch, sync = obs_to_batch([obs], device), (torch.cuda.synchronize if device.type == "cuda" else lambda: None)
+    batch = obs_to_batch([obs], device)
+
+    def sync():                                                          # a CUDA call returns before it is done
+        if device.type == "cuda":
+            torch.cuda.synchronize()
     times = [[] for _ in policies]
     for i in range(3 + repeats):                                         # 3 warm-up rounds
         for p, t in zip(policies, times):
@@ -765,9 +800,13 @@ def markdown(rows):
     """A list of dicts -> a markdown table, one column per key seen (blank where a row lacks it), floats to 3
     significant digits."""
     keys = list(dict.fromkeys(k for r in rows for k in r))
-    cell = lambda v: f"{v:.3g}" if isinstance(v, float) else str(v)   # noqa: E731
     return "\n".join([f"| {' | '.join(keys)} |", "|---" * len(keys) + "|"]
-                     + [f"| {' | '.join(cell(r[k]) if k in r else '' for k in keys)} |" for r in rows])
+                     + [f"| {' | '.join(_cell(r[k]) if k in r else '' for k in keys)} |" for r in rows])
+
+
+def _cell(v):
+    """A markdown table cell: a float to 3 significant digits."""
+    return f"{v:.3g}" if isinstance(v, float) else str(v)
 
 
 def _accumulate(sums, key, x, mask):
@@ -775,6 +814,11 @@ def _accumulate(sums, key, x, mask):
     entry = sums.setdefault(key, [0.0, 0])
     entry[0] += float((x * mask).sum())
     entry[1] += int(mask.expand_as(x).sum())
+
+
+def _mean(sums, key):
+    """The mean that _accumulate gathered under key (0 over no pixels)."""
+    return sums[key][0] / max(sums[key][1], 1)
 
 
 def after_training(ckpt_path):

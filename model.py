@@ -350,6 +350,11 @@ class GaussianDecoder(nn.Module):
                 "depth": depth}  # (B, V, f, f)
 
 
+def per_slot(x, n):
+    """(B, ...) -> (B, n, ...): x for each of n horizon slots (expanded, not copied)."""
+    return x[:, None].expand(x.shape[0], n, *x.shape[1:])
+
+
 class WorldHead(nn.Module):
     """World Representation Head W_psi (eq:world_head), training only: H^S -> Current World, H^P -> Future Worlds."""
 
@@ -394,8 +399,7 @@ class WorldHead(nn.Module):
         cond = self.pred_proj(h_pred + self.horizon_emb)  # (B, Hn, C) from H^P_h and e_h
         if cfg.variant == "uncoupled":  # new Gaussians per horizon: no shared primitive has a motion to supervise
             field_h = field[:, None] + cond[:, :, None, :, None, None]  # (B, Hn, V, C, f, f)
-            rep = lambda x: x[:, None].expand(B, Hn, *x.shape[1:]).flatten(0, 1)  # (B*Hn, ...)
-            fut = self.future(field_h.flatten(0, 1), rep(img), rep(K), rep(viewmat))
+            fut = self.future(field_h.flatten(0, 1), *(per_slot(x, Hn).flatten(0, 1) for x in (img, K, viewmat)))
             fut = {k: v.unflatten(0, (B, Hn)) for k, v in fut.items() if k != "depth"}  # (B, Hn, N, ...)
             world["future"] = {**fut, "delta": None, "gate": None, "motion": None}
             return world
@@ -404,11 +408,9 @@ class WorldHead(nn.Module):
         delta = out[..., :3]  # (B, Hn, N, 3) metres, eq:future_residual
         gate = torch.sigmoid(out[..., 3]) if cfg.gating else None  # (B, Hn, N) m in [0,1]; None: m = 1
         motion = delta if gate is None else gate[..., None] * delta  # (B, Hn, N, 3) m * delta_mu
-        keep = lambda x: x[:, None].expand(B, Hn, *x.shape[1:])  # (B, Hn, N, ...) inherited, eq:future_world
         world["future"] = {"means": world["means"][:, None] + motion,  # eq:future_center
-                           "quats": keep(world["quats"]), "scales": keep(world["scales"]),
-                           "opacities": keep(world["opacities"]), "sh": keep(world["sh"]),
-                           "delta": delta, "gate": gate, "motion": motion}
+                           **{k: per_slot(world[k], Hn) for k in ("quats", "scales", "opacities", "sh")},  # inherited,
+                           "delta": delta, "gate": gate, "motion": motion}  # eq:future_world
         return world
 
 

@@ -278,14 +278,14 @@ class PickPlaceEnv:
         self.data = mujoco.MjData(self.model)
         self.renderer = RGBDRenderer(self.model, self.size)
         self.n_substeps = round(1.0 / CONTROL_HZ / PHYSICS_DT)
-        m, name2id = self.model, lambda kind, n: mujoco.mj_name2id(self.model, kind, n)
-        self.cam_ids = [name2id(mujoco.mjtObj.mjOBJ_CAMERA, v) for v in VIEWS]
-        self.body = {n: name2id(mujoco.mjtObj.mjOBJ_BODY, n) for n in [*OBJECTS, *PLATES, "finger_l", "finger_r"]}
-        self.confounders = [name2id(mujoco.mjtObj.mjOBJ_BODY, f"confounder{i}") for i in range(len(CONFOUNDERS))]
+        m = self.model
+        self.cam_ids = [m.camera(v).id for v in VIEWS]
+        self.body = {n: m.body(n).id for n in [*OBJECTS, *PLATES, "finger_l", "finger_r"]}
+        self.confounders = [m.body(f"confounder{i}").id for i in range(len(CONFOUNDERS))]
         self.finger_geoms = {int(g) for g in np.flatnonzero(np.isin(m.geom_bodyid,
                                                                     [self.body["finger_l"], self.body["finger_r"]]))}
-        self.geom = {n: name2id(mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("table", "floor")}
-        self.mat = {n: name2id(mujoco.mjtObj.mjOBJ_MATERIAL, n) for n in ["plain", *(f"checker{k}" for k in CHECKERS)]}
+        self.geom = {n: m.geom(n).id for n in ("table", "floor")}
+        self.mat = {n: m.material(n).id for n in ["plain", *(f"checker{k}" for k in CHECKERS)]}
         self.defaults = {k: getattr(m, k).copy() for k in ("light_dir", "light_diffuse", "light_ambient", "geom_rgba")}
         self.rng = self.shift_rng = np.random.default_rng(0)
         self.steps, self.corruption = 0, None
@@ -433,16 +433,21 @@ class PickPlaceEnv:
         regions = {name: PLATE_REGION for name in PLATES} | {name: OBJ_REGION for name in OBJECTS}
         if displaced:                                                    # beyond the training region by d
             d, (ox, oy), (px, py) = abs(_draw(srng, LAYOUT_SHIFT * strength)), OBJ_REGION, PLATE_REGION
-            band = lambda edge, out: (edge + out * d, edge + out * (d + 0.01))[::out]  # noqa: E731  1 cm wide
+
+            def band(edge, out):                                         # 1 cm wide, d beyond edge (out: +-1)
+                return (edge + out * d, edge + out * (d + 0.01))[::out]
             regions[self.task[0]] = {"left": (band(ox[0], -1), oy), "right": (band(ox[1], 1), oy),
                                 "front": (ox, band(oy[0], -1)), "gap": (ox, band(oy[1], 1))}[srng.choice(
                                     ["left", "right", "front", "gap"])]
             if srng.random() < 0.5:                                      # the plate too, sideways
                 regions[self.task[1]] = (band(px[1], 1) if srng.random() < 0.5 else band(px[0], -1), py)
-        first = lambda names, region: sorted(names, key=lambda n: regions[n] is region)  # noqa: E731  displaced
-        for name in first(PLATES, PLATE_REGION):                         # first, into their narrow band; else a
+
+        def displaced_first(names, region):
+            """The displaced first, into their narrow band; the others in a fixed order, whatever the task."""
+            return sorted(names, key=lambda n: regions[n] is region)
+        for name in displaced_first(PLATES, PLATE_REGION):
             self.model.body_pos[self.body[name]] = [*sample(regions[name], PLATE_RADIUS + 0.005), 0.0]
-        for name in first(OBJECTS, OBJ_REGION):                          # fixed order, whatever the task
+        for name in displaced_first(OBJECTS, OBJ_REGION):
             self._set_free(self.body[name], sample(regions[name], 0.04), rng.uniform(-np.pi, np.pi))
         for i, b in enumerate(self.confounders):                         # lures draw from the shift's stream,
             if i < lures:                                                # so the layout stays the seed's
@@ -559,7 +564,9 @@ class PickPlaceEnv:
         obj = d.xpos[self.body[self.task[0]]].copy()
         plate = d.xpos[self.body[self.task[1]]].copy()
         grip, self.phase_steps = -1.0, self.phase_steps + 1
-        near = lambda goal, tol=0.006: np.linalg.norm(goal - tcp) < tol  # noqa: E731
+
+        def near(goal, tol=0.006):
+            return np.linalg.norm(goal - tcp) < tol
         grasped = gap < 2 * OBJ_HALF + 0.004 and np.linalg.norm(obj - tcp) < 0.03
         if self.phase in ("lift", "carry", "lower") and not grasped and self.phase_steps > 3:
             self.phase = "reach"                                         # dropped it: start over
@@ -727,11 +734,10 @@ def gaussian_flow(arrays, t, th, stride):
     """scene_flow at the pixel of every pixel-aligned Gaussian (at_gaussians), from steps t to th of one demo's
     arrays (collect). t, th (n,) step indices. Returns flow (n,V,h,w,3) metres, static (n,V,h,w) and supervised
     (n,V,h,w): valid and on a body."""
-    src = lambda x: at_gaussians(x[t], stride)  # noqa: E731
-    flow, static = scene_flow(src(arrays["depth"]), arrays["K"][t], arrays["viewmat"][t], src(arrays["seg"]),
-                              src(arrays["valid"]), arrays["poses"][t][:, None], arrays["poses"][th][:, None],
-                              stride=stride)
-    return flow, static, src(arrays["valid"]) & (src(arrays["seg"]) >= 0)
+    depth, seg, valid = (at_gaussians(arrays[k][t], stride) for k in ("depth", "seg", "valid"))
+    flow, static = scene_flow(depth, arrays["K"][t], arrays["viewmat"][t], seg, valid, arrays["poses"][t][:, None],
+                              arrays["poses"][th][:, None], stride=stride)
+    return flow, static, valid & (seg >= 0)
 
 
 def _demo_format(path):

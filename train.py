@@ -190,7 +190,7 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
     net = wrap_ddp(policy) if n_ranks > 1 else policy                     # what train_step calls
     ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())  # after DDP's broadcast
     ema.to(device).eval().requires_grad_(False)
-    log = print if rank == 0 else (lambda *a, **k: None)
+    log = print if rank == 0 else silent                                 # only rank 0 logs
     log(f"training {run_label(cfg, mcfg, weights)} on {device} x {n_ranks}, {torch.get_num_threads()} threads, from "
         f"{start}: {len(files)} demos, {policy.param_counts()['total'] / 1e6:.2f}M parameters, {cfg.steps} steps")
     saved, t_log, t_start, start_step = step if prior is not None else None, time.time(), time.time(), step
@@ -314,6 +314,10 @@ def distributed(cfg):
     return rank, n_ranks, device
 
 
+def silent(*args, **kwargs):
+    """print's stand-in on the ranks that do not log."""
+
+
 def wrap_ddp(policy):
     """DDP broadcasts rank 0's weights, then averages gradients every step. Unused parameters are allowed: a step
     whose sampled horizons all fall past the episode's end leaves part of the head without a gradient. A rank
@@ -327,12 +331,13 @@ def collect_demos(cfg, rank=0, n_ranks=1, episodes=None):
     folder per camera setting and task set, so runs that differ in them never share demos."""
     out_dir = cfg.data_dir or ("data/demos" + ("" if cfg.camera_jitter else "_fixed")
                                + ("" if cfg.tasks == 1 else f"_{cfg.tasks}tasks"))
-    collect = lambda: sim.collect(episodes or cfg.episodes, seed=cfg.data_seed, out_dir=out_dir,  # noqa: E731
-                                  camera_jitter=cfg.camera_jitter, tasks=cfg.tasks, verbose=rank == 0)
-    files = collect() if rank == 0 else None
-    if n_ranks > 1:
-        dist.barrier()
-    return files if rank == 0 else collect()
+    if rank > 0:
+        dist.barrier()                                                   # until rank 0 has collected them
+    files = sim.collect(episodes or cfg.episodes, seed=cfg.data_seed, out_dir=out_dir,
+                        camera_jitter=cfg.camera_jitter, tasks=cfg.tasks, verbose=rank == 0)
+    if rank == 0 and n_ranks > 1:
+        dist.barrier()                                                   # the other ranks now read the cache
+    return files
 
 
 def model_config(cfg, prior, base, files, model_fields):
@@ -365,9 +370,9 @@ class Demos:
         self.n = len(self.last)
 
     def stats(self):
-        a, s = self.arrays["action"], self.arrays["state"]
-        std = lambda x: np.maximum(x.std(0), 1e-3)                       # noqa: E731
-        return [torch.tensor(v, dtype=torch.float32) for v in (s.mean(0), std(s), a.mean(0), std(a))]
+        """State mean and std, then action mean and std, of every demo step; a std is at least 1e-3."""
+        return [torch.tensor(v, dtype=torch.float32) for x in (self.arrays["state"], self.arrays["action"])
+                for v in (x.mean(0), np.maximum(x.std(0), 1e-3))]
 
     def policy_batch(self, idx, rng, augment, plain=0):
         """Policy inputs for steps idx, with openpi's augmentation when `augment` (augment_images; the first
@@ -389,16 +394,13 @@ class Demos:
         (M*Vr,1,S,S), K scaled to S (M*Vr,3,3), viewmat (M*Vr,4,4)."""
         H = self.arrays["rgb"].shape[2]
         A = {k: self.arrays[k][idx][:, views] for k in ("rgb", "valid", "depth", "K", "viewmat")}  # (M, Vr, ...)
-        f = H // size
-        pool = lambda x: x.reshape(*x.shape[:-2], size, f, size, f)    # noqa: E731
-        rgb = pool(torch.from_numpy(A["rgb"]).permute(0, 1, 4, 2, 3).float() / 255).mean((-3, -1))
-        valid = pool(torch.from_numpy(A["valid"])).all(-1).all(-2)[:, :, None]
-        depth = pool(torch.from_numpy(A["depth"])).mean((-3, -1))[:, :, None]  # mixed only where invalid
+        rgb = blocks(torch.from_numpy(A["rgb"]).permute(0, 1, 4, 2, 3).float() / 255, size).mean((-3, -1))
+        valid = blocks(torch.from_numpy(A["valid"]), size).all(-1).all(-2)[:, :, None]
+        depth = blocks(torch.from_numpy(A["depth"]), size).mean((-3, -1))[:, :, None]  # mixed only where invalid
         K = torch.from_numpy(A["K"]).clone()
         K[..., :2, :] *= size / H                                        # pixel centres stay at (j+0.5, i+0.5)
-        flat = lambda x: x.flatten(0, 1)                                 # noqa: E731  (M*Vr, ...)
-        return {"rgb": flat(rgb), "depth": flat(depth), "valid": flat(valid), "K": flat(K),
-                "viewmat": flat(torch.from_numpy(A["viewmat"]))}
+        out = {"rgb": rgb, "depth": depth, "valid": valid, "K": K, "viewmat": torch.from_numpy(A["viewmat"])}
+        return {k: x.flatten(0, 1) for k, x in out.items()}            # (M*Vr, ...)
 
     def world_targets(self, idx, rng, cfg, future):
         """Current targets for idx, and future targets for cfg.render_horizons random slots (eq:future_render),
@@ -415,12 +417,12 @@ class Demos:
         th = idx[:, None] + self.horizons[slot]                          # (R, Hr) global step of t+h
         ok = th <= self.last[idx][:, None]                               # inside the episode
         th = np.where(ok, th, idx[:, None])
-        flow, static, supervised = sim.gaussian_flow(A, np.repeat(idx, len(slot)), th.ravel(), s)
-        per_gauss = lambda x: torch.from_numpy(x.reshape(len(idx), len(slot), -1, *x.shape[4:]))  # noqa: E731
+        per_step = sim.gaussian_flow(A, np.repeat(idx, len(slot)), th.ravel(), s)  # (R*Hr, V, f, f, ...)
+        flow, static, supervised = (torch.from_numpy(x.reshape(len(idx), len(slot), -1, *x.shape[4:]))
+                                    for x in per_step)                   # (R, Hr, N, ...) per Gaussian
         targets["fut"] = {**self.images(th.ravel(), views, cfg.render_size),
                           "slot": torch.from_numpy(slot), "horizon_valid": torch.from_numpy(ok),
-                          "flow": per_gauss(flow), "flow_valid": per_gauss(supervised),
-                          "static": per_gauss(static)}
+                          "flow": flow, "flow_valid": supervised, "static": static}
         return targets
 
 
@@ -453,13 +455,23 @@ def augment_images(rgb, K, viewmat, rng, plain=0):
         roll = torch.eye(4).repeat(len(R), 1, 1)
         roll[:, :2, :2] = R                                              # the camera frame turned about its z axis
         viewmat[plain:, 0] = roll @ viewmat[plain:, 0]
-    u = lambda lo_hi: torch.from_numpy(rng.uniform(1 - lo_hi, 1 + lo_hi, (B, V, 1, 1, 1))).float()  # noqa: E731
-    gray = lambda x: (x * torch.tensor([0.299, 0.587, 0.114])[:, None, None]).sum(2, keepdim=True)  # noqa: E731
-    rgb = (rgb * u(AUGMENT["brightness"])).clamp(0, 1)
-    mean = gray(rgb).mean((-2, -1), keepdim=True)
-    rgb = ((rgb - mean) * u(AUGMENT["contrast"]) + mean).clamp(0, 1)
-    g = gray(rgb)
-    return ((rgb - g) * u(AUGMENT["saturation"]) + g).clamp(0, 1), K, viewmat
+    u = {k: torch.from_numpy(rng.uniform(1 - AUGMENT[k], 1 + AUGMENT[k], (B, V, 1, 1, 1))).float()
+         for k in ("brightness", "contrast", "saturation")}             # one factor per image, in this order
+    rgb = (rgb * u["brightness"]).clamp(0, 1)
+    mean = grayscale(rgb).mean((-2, -1), keepdim=True)
+    rgb = ((rgb - mean) * u["contrast"] + mean).clamp(0, 1)
+    g = grayscale(rgb)
+    return ((rgb - g) * u["saturation"] + g).clamp(0, 1), K, viewmat
+
+
+def grayscale(rgb):
+    """The luma (B,V,1,H,W) of images (B,V,3,H,W), with torchvision's weights."""
+    return (rgb * torch.tensor([0.299, 0.587, 0.114])[:, None, None]).sum(2, keepdim=True)
+
+
+def blocks(x, size):
+    """(..., H, W) -> (..., size, H / size, size, W / size): the blocks that an area downsampling to size averages."""
+    return x.reshape(*x.shape[:-2], size, x.shape[-2] // size, size, x.shape[-1] // size)
 
 
 def to_device(obj, device):
