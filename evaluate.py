@@ -37,8 +37,8 @@ VAL_SEED = 2_000_000
 LEVELS = (1, 2, 3, 4, 5)
 DEFAULT_CKPT = "runs/full/ckpt.pt"  # python train.py writes it
 SHIPPED_CKPT = "results/main/full_s0/policy.pt"  # what the default evaluates right after cloning
-EXEC_STEPS = 2  # actions run per chunk: standard success on validation seeds with benchmark v1 was 29, 28, 26 and
-# 15 of 30 for 1, 2, 4, 8; 2 is within noise of 1 at half the inference
+EXEC_STEPS = 2  # actions run per chunk: on validation seeds (benchmark v1) as good as 1, within the noise, at half
+# the policy calls; longer open-loop runs did worse
 
 
 def wilson(successes, n, z=1.96):
@@ -780,7 +780,7 @@ def free_cores(sample=0.1, stat="/proc/stat"):
     """The thread count for this machine as it is now: its cores minus those busy with other work, sampled over
     `sample` seconds before any of ours runs (Linux /proc/stat; elsewhere the load average), at most torch's
     default; OMP_NUM_THREADS, when set, pins it. A thread pool that shares a core with another program stalls at
-    every barrier: 2 threads beside one busy core took 2.0x a 1-thread step (results/README.md, "Speed")."""
+    every barrier, slower than one thread alone (results/README.md, "Speed")."""
     n = os.cpu_count() or 1
     if "OMP_NUM_THREADS" in os.environ or torch.get_num_threads() == 1:
         return torch.get_num_threads()

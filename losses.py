@@ -26,7 +26,7 @@ import splat
 
 @dataclass
 class LossWeights:
-    cur: float = 0.1       # lambda_cur, weight of L_cur (0.1 beat 1 and 10 on validation seeds: results/README.md)
+    cur: float = 0.1       # lambda_cur, weight of L_cur (chosen on validation seeds: results/README.md)
     fut: float = 0.1       # lambda_fut, weight of the Future World objective L_fut (as lambda_cur)
     rgb: float = 1.0       # lambda_rgb, L1 + D-SSIM photometric term (current and future)
     ssim: float = 0.2      # share of (1 - SSIM) inside L_rgb, as in 3DGS

@@ -330,7 +330,7 @@ class GaussianDecoder(nn.Module):
         f_geo = self.geo(field.flatten(0, 1))  # (B*V, C, f, f)
         raw = self.geo_out(f_geo).unflatten(0, (B, V)).permute(0, 1, 3, 4, 2)  # (B, V, f, f, 9)
         d_raw, s_raw, q_raw, o_raw = raw.split([1, 3, 4, 1], -1)
-        # softplus: positive, linear far out, no floor above the wrist's nearest cells (about 4 cm); results/README.md
+        # softplus: positive, linear far out, no floor above the wrist's nearest cells (results/README.md)
         depth = F.softplus(d_raw[..., 0] + math.log(math.expm1(cfg.depth_init)))  # (B, V, f, f) metres, > 0
         focal = (K[..., 0, 0] + K[..., 1, 1]) / 2  # (B, V) pixels
         # a field pixel's footprint at that depth; not detached, so a Gaussian that nears its camera shrinks and
@@ -517,7 +517,7 @@ class Policy(nn.Module):
     @torch.no_grad()
     def sample_actions(self, obs, noise=None, num_steps=None, prefix=None):
         """Euler integration of the flow from t = 1 (noise) to t = 0 over the cached prefix; raw-unit actions.
-        prefix: encode(obs) when already computed (a probe may edit its K/V)."""
+        prefix: encode(obs) when already computed (feature_change and attention_shares reuse theirs)."""
         num_steps = num_steps or self.cfg.flow_steps
         prefix = self.encode(obs) if prefix is None else prefix  # prefix K/V computed once, reused by every step
         B = obs["state"].shape[0]

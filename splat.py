@@ -3,9 +3,9 @@
 The classic 3DGS renderer (Kerbl et al. 2023) with the semantics of gsplat 1.5.3's default `rasterization` (classic,
 packed=False, 16x16 tiles, "RGB+ED", no background: black), written for a CPU and to be read top to bottom:
 
-1. Covariance (paper eq. 6).  Sigma = M M^T with M = R(q) diag(s) for unit quaternion q and scales s: positive
+1. Covariance (3DGS eq. 6).  Sigma = M M^T with M = R(q) diag(s) for unit quaternion q and scales s: positive
    semi-definite by construction.
-2. Projection (paper eq. 5, EWA).  t = W mu + t_w2c in the camera, pixel (fx t_x / t_z + cx, fy t_y / t_z + cy),
+2. Projection (3DGS eq. 5, EWA).  t = W mu + t_w2c in the camera, pixel (fx t_x / t_z + cx, fy t_y / t_z + cy),
    and Sigma_2d = (J W M)(J W M)^T with J the Jacobian of that map at t, taken with t_x/t_z clamped to
    [-(cx/fx + 0.3 tan_x), (W - cx)/fx + 0.3 tan_x], tan_x = W / (2 fx) (likewise y): Gaussians far beside the view
    get no huge splats.
@@ -15,10 +15,10 @@ packed=False, 16x16 tiles, "RGB+ED", no background: black), written for a CPU an
    k = min(3.33, sqrt(2 ln(255 o))) (`rasterization` hands gsplat's projection the opacities for this).  Culled:
    z outside [0.01, 1e10], det(Sigma_2d) <= 0, o < 1/255, both radii 0, a box off the image (mean + r <= 0 or
    mean - r >= size, per axis).
-4. Tiles (paper Sec. 6).  A Gaussian is listed in the 16x16 tiles [floor((m - r)/16), ceil((m + r)/16)) per axis,
+4. Tiles (3DGS Sec. 6).  A Gaussian is listed in the 16x16 tiles [floor((m - r)/16), ceil((m + r)/16)) per axis,
    each list near to far by the camera z of the mean (ties: index order), and is evaluated at every pixel of every
    tile it is listed in.
-5. Compositing (paper eq. 3), per pixel along its tile's list: skip if sigma < 0; alpha = min(0.999, o exp(-sigma));
+5. Compositing (3DGS eq. 3), per pixel along its tile's list: skip if sigma < 0; alpha = min(0.999, o exp(-sigma));
    skip if alpha < 1/255; stop, and draw neither it nor any behind it, once T (1 - alpha) <= 1e-4; else add
    w (rgb, z, 1) with w = alpha T, T *= 1 - alpha.  rgb = sum w rgb + T background, alpha = 1 - T, depth =
    sum w z / max(alpha, 1e-10) (expected depth).  T only falls along the list, so the loop is a threshold on a
@@ -274,7 +274,7 @@ def _bin_blocks(mean2d, radii, valid, order, opacities, width, height):
     key = ((pair_g // N) * blocks_y + b0[:, 1] + local // span[:, 0]) * blocks_x \
         + b0[:, 0] + local % span[:, 0]                                # (P,) block id
     if B * blocks_x * blocks_y < 2**31:
-        key = key.int()                                                # sorts about 2x faster
+        key = key.int()                                                # int32 keys sort faster
     key, perm = torch.sort(key, stable=True)                           # stable: keeps depth order
     blocks, lengths = torch.unique_consecutive(key, return_counts=True)   # (Tn,)
     row = torch.repeat_interleave(torch.arange(blocks.numel(), device=dev), lengths)   # (P,)
@@ -312,9 +312,9 @@ def _alpha(ux, uy, v):
     """alpha (M, Ht*Wt, K) = min(0.999, o exp(-sigma)), exactly 0 where below 1/255."""
     u = ux[:, None, :, :] + uy[:, :, None, :]                          # (M, Ht, Wt, K)
     log_alpha = torch.addcmul(v[:, :, None, :], u, u, value=-1)
-    # The floor only touches skipped pairs; exp() that underflows is ten times slower.
+    # The floor only touches skipped pairs; exp() that underflows is much slower.
     alpha = torch.exp(log_alpha.clamp_min(-10.0))
-    alpha = F.threshold(alpha, _just_below(ALPHA_MIN, u.dtype), 0.0)  # 6x faster than torch.where
+    alpha = F.threshold(alpha, _just_below(ALPHA_MIN, u.dtype), 0.0)  # faster than torch.where
     return alpha.clamp(max=ALPHA_MAX).flatten(1, 2)
 
 

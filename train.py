@@ -554,7 +554,7 @@ def load_base_weights(policy, base):
 
 def write_policy(ckpt_path, path, **more):
     """The trained policy of ckpt_path as a file to ship: its evaluation weights (the policy's EMA, the head's
-    latest, for --visualize) and configs, no optimiser state or raw weights, so a third of the size. evaluate.py
+    latest, for --visualize) and configs, no optimiser state or raw weights, so far smaller. evaluate.py
     reads it like a checkpoint. more: entries to add (the base's command). Written atomically; returns its SHA-256."""
     ckpt = model.load_checkpoint(ckpt_path)
     save_checkpoint(path, **{k: ckpt[k] for k in ("model_config", "train_config", "loss_weights", "run", "step",
