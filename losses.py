@@ -84,13 +84,14 @@ def masked_mean(x, mask):
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
-def render(gauss, tgt):
+def render(gauss, tgt, rasterize=splat.rasterize):
     """Render M images of Gaussians gauss[k] (M,N,...) with the target cameras tgt["K"] (M,3,3) at the target's
-    size and tgt["viewmat"] (M,4,4) (eq:current_render, eq:future_render): rgb, depth, alpha (M,C,S,S)."""
+    size and tgt["viewmat"] (M,4,4) (eq:current_render, eq:future_render): rgb, depth, alpha (M,C,S,S). rasterize:
+    splat.rasterize, or splat.rasterize_dense (its reference, which --bench times)."""
     size = tgt["rgb"].shape[-1]
     colors = splat.sh_to_color(gauss["sh"], gauss["means"], splat.camera_centers(tgt["viewmat"]))  # (M, N, 3)
-    images = splat.rasterize(gauss["means"], gauss["quats"], gauss["scales"], gauss["opacities"], colors,
-                             tgt["viewmat"], tgt["K"], size, size)
+    images = rasterize(gauss["means"], gauss["quats"], gauss["scales"], gauss["opacities"], colors, tgt["viewmat"],
+                       tgt["K"], size, size)
     for name, img in zip(("rgb", "depth", "alpha"), images):
         if not torch.isfinite(img).all():
             raise FloatingPointError(f"the renderer produced a non-finite {name} image")
@@ -107,14 +108,14 @@ def photometric(rgb, target, w):
     return (1 - w.ssim) * (rgb - target).abs().mean() + w.ssim * (1 - ssim(rgb, target))
 
 
-def current_loss(world, tgt, w):
+def current_loss(world, tgt, w, rasterize=splat.rasterize):
     """L_cur = lambda_rgb L_rgb + lambda_depth L_depth + lambda_alpha L_alpha + lambda_reg L_reg
     (eq:current_objective). world: the Current World of R samples (R,N,...); tgt: their images seen from V views,
     (R*V, ...) sample-major: "rgb" (R*V,3,S,S), "depth" and "valid" (R*V,1,S,S), "K" at size S, "viewmat", and
     for every view (rendered or not) the depth and validity at each Gaussian's pixel, "gauss_depth" and
     "gauss_valid" (R,V_all,f,f). Returns the loss, its terms and the rendered images."""
     V = len(tgt["K"]) // len(world["means"])
-    rgb, depth, alpha = render(per_view(world, V), tgt)
+    rgb, depth, alpha = render(per_view(world, V), tgt, rasterize)
     # Depth twice: the render, and bar D_t (eq:gaussian_attributes) of every view, so that each view's own
     # Gaussians are placed even where the other view's already draw its pixels.
     terms = {"rgb": photometric(rgb, tgt["rgb"], w),
@@ -127,7 +128,7 @@ def current_loss(world, tgt, w):
     return loss, terms, (rgb, depth, alpha)
 
 
-def future_loss(future, tgt, w):
+def future_loss(future, tgt, w, rasterize=splat.rasterize):
     """L_fut (eq:future_objective) = lambda_rgb L_rgb + lambda_depth L_depth over the Future Worlds G_{t+h} seen with
     the cameras of t+h, + lambda_flow L_flow + lambda_stat L_stat for residual futures. future: the head's futures
     of R samples at the horizon slots tgt["slot"] (Hr,), each (R,Hn,N,...); tgt images (R*Hr*V, ...) in (sample,
@@ -139,7 +140,7 @@ def future_loss(future, tgt, w):
     if ok.any():                                                         # horizons past the episode: no target
         gauss = {k: future[k][:, slot][ok] for k in GAUSS}               # (n_ok, N, ...)
         seen = {k: tgt[k][ok.flatten().repeat_interleave(V)] for k in ("rgb", "depth", "valid", "K", "viewmat")}
-        rgb, depth, alpha = images = render(per_view(gauss, V), seen)
+        rgb, depth, alpha = images = render(per_view(gauss, V), seen, rasterize)
         terms["rgb"] = photometric(rgb, seen["rgb"], w)
         terms["depth"] = masked_mean((depth - seen["depth"]).abs(), seen["valid"])
         loss = w.rgb * terms["rgb"] + w.depth * terms["depth"]
@@ -169,7 +170,7 @@ def target_loss(out, positions):
     return ((out["readout"] - positions) * 10).pow(2).mean()
 
 
-def total_loss(out, targets, w):
+def total_loss(out, targets, w, rasterize=splat.rasterize):
     """L = L_act + lambda_cur L_cur + lambda_fut L_fut (eq:joint_objective). out: the policy's forward dict;
     targets: {"cur": ..., "fut": ...} for the samples the head decoded ({} without a head), and "positions"
     (B, 2, 3) the named object's and plate's world positions when the policy reads them out (target_readout).
@@ -181,11 +182,11 @@ def total_loss(out, targets, w):
         loss = loss + w.target * log["target"]
     world = out["world"]
     if world is not None and "cur" in targets:
-        l_cur, terms, _ = current_loss(world, targets["cur"], w)
+        l_cur, terms, _ = current_loss(world, targets["cur"], w, rasterize)
         loss = loss + w.cur * l_cur
         log.update({f"cur_{k}": v for k, v in terms.items()})
     if world is not None and world.get("future") is not None and "fut" in targets:
-        l_fut, terms, _ = future_loss(world["future"], targets["fut"], w)
+        l_fut, terms, _ = future_loss(world["future"], targets["fut"], w, rasterize)
         loss = loss + w.fut * l_fut
         log.update({f"fut_{k}": v for k, v in terms.items()})
     log = {k: float(v.detach()) for k, v in log.items()}

@@ -1690,11 +1690,11 @@ def test_bench_trains_with_the_model_flags_and_loss_weights_given(tiny_run, monk
     cfg, model_fields, w, _ = train.parse_args(tiny_args(data, "unused", "--field-dim", "32",
                                                          "--lambda-flow", "0"))
     seen = []
-    monkeypatch.setattr(train, "train_step", lambda policy, opt, demos, cfg, weights, *a: seen.append(
-        (policy.cfg.variant, policy.cfg.field_dim, policy.cfg.d_model, weights.flow)))
+    monkeypatch.setattr(train, "train_step", lambda policy, opt, demos, cfg, weights, *a, rasterize: seen.append(
+        (policy.cfg.variant, policy.cfg.field_dim, policy.cfg.d_model, weights.flow, rasterize)))
     train.bench(cfg, w, model_fields, ["pi05", "full"], steps=1)
-    d = train.TINY["d_model"]
-    assert seen == [("pi05", 32, d, 0.0), ("full", 32, d, 0.0), ("full", 32, d, 0.0)] * 3  # and the dense rasterizer
+    d, tiled, dense = train.TINY["d_model"], splat.rasterize, splat.rasterize_dense
+    assert seen == [("pi05", 32, d, 0.0, tiled), ("full", 32, d, 0.0, tiled), ("full", 32, d, 0.0, dense)] * 3
 
 
 @pytest.mark.parametrize("argv, message", [

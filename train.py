@@ -32,7 +32,6 @@ import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass, fields, replace
-from unittest import mock
 
 import numpy as np
 import torch
@@ -121,11 +120,12 @@ NEW_PARTS = ("world.", "head.")  # names of the parts a pi05 base lacks: the wor
 
 
 # ------------------------------------------------------------------ one optimiser step
-def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_size=None, render_rng=None):
+def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_size=None, render_rng=None,
+               rasterize=splat.rasterize):
     """One optimiser step on a random batch drawn from `shard` (demo step indices, default all); the head decodes
     and renders only the first render_batch samples. rng draws the batch and its augmentation, render_rng (default
     rng) the rendered views and horizons, so arms with and without a head can draw the same batches. `policy` may
-    be wrapped in DistributedDataParallel."""
+    be wrapped in DistributedDataParallel; rasterize renders the worlds (losses.render)."""
     core = getattr(policy, "module", policy)                             # the Policy inside a DDP wrapper
     shard = np.arange(demos.n) if shard is None else shard
     idx = shard[rng.integers(0, len(shard), batch_size or cfg.batch_size)]
@@ -138,7 +138,7 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
         world_index = torch.arange(keep, device=device)
     targets["positions"] = batch["positions"]
     out = policy(batch, world_index=world_index)
-    loss, terms = losses.total_loss(out, targets, weights)
+    loss, terms = losses.total_loss(out, targets, weights, rasterize)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     clip_gradients(core, cfg.grad_clip)
@@ -610,9 +610,8 @@ def bench(cfg, weights, model_fields, variants, steps=20):
     rng, times = np.random.default_rng(0), {label: [] for label in rows}
     for i in range(steps + 2):                                           # 2 warm-up rounds
         for label, (v, rasterize) in rows.items():
-            with mock.patch.object(splat, "rasterize", rasterize):
-                t0 = time.perf_counter()
-                train_step(*runs[v], demos, cfg, weights, rng, torch.device("cpu"))
+            t0 = time.perf_counter()
+            train_step(*runs[v], demos, cfg, weights, rng, torch.device("cpu"), rasterize=rasterize)
             if i >= 2:
                 times[label].append(time.perf_counter() - t0)
     base = np.median(times[variants[0]])
