@@ -32,6 +32,7 @@ import model
 import sim
 import splat
 
+
 EVAL_SEED = 1_000_000  # test seeds, for final tables; every recipe and calibration choice uses VAL_SEED
 VAL_SEED = 2_000_000
 LEVELS = (1, 2, 3, 4, 5)
@@ -104,21 +105,6 @@ def run_condition(envs, policy, shift, episodes, seed, strengths, exec_steps, vi
     return sorted(done, key=lambda ep: ep.index)
 
 
-def write_video(path, frames, success, fps=10):
-    import cv2
-    h, w = frames[0].shape[:2]
-    scale = max(1, 256 // h)
-    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w * scale, h * scale))
-    if not writer.isOpened():
-        raise RuntimeError(f"OpenCV could not open a video writer for {path}")
-    for f in frames:
-        big = cv2.resize(f[..., ::-1], (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
-        colour = (0, 200, 0) if success else (0, 0, 220)
-        cv2.putText(big, "success" if success else "failure", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, colour, 2)
-        writer.write(big)
-    writer.release()
-
-
 def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos=3, batch=50, progress=True,
              meta=None, tasks=1):
     """Run `episodes` episodes per shift over `levels` (integer strengths), `batch` at a time, in a scene of `tasks`
@@ -175,13 +161,6 @@ def run_conditions(policy, conditions, episodes, seed, exec_steps, out_dir, vide
 def counter(name, done, episodes):
     """The progress of a condition: its episodes done (Episodes) and their successes."""
     return f"{name}: {len(done)}/{episodes} episodes, {sum(e.info['success'] for e in done)} successes"
-
-
-def write_json(path, obj):
-    """Write to a temp file, then rename: an interrupted run never leaves half a report."""
-    with open(path + ".tmp", "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(path + ".tmp", path)
 
 
 def rates(records, shifts):
@@ -268,21 +247,6 @@ def compare(paths, chart=None):
     if chart:
         draw_chart(chart, cell, variants, shifts)
     return "\n".join(lines)
-
-
-def read_report(path):
-    """A report.json of evaluate (or a world_<shift>.json of --visualize --sweep), or a ValueError naming the file."""
-    try:
-        with open(path) as f:
-            report = json.load(f)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path} is not a readable JSON report ({e})") from e
-    need = ("rows", "sweep") if isinstance(report, dict) and "rows" in report else (
-        "run", "train_seed", "episodes", "rates", "exec_steps", *(() if "sweep" in report else ("levels",)))
-    if not isinstance(report, dict) or any(k not in report for k in need):
-        raise ValueError(f"{path} is not an evaluation report (it lacks {', '.join(need)}); write one with: "
-                         "python evaluate.py --shift all --out <folder>")
-    return report
 
 
 def paired(d):
@@ -495,18 +459,6 @@ def draw_curves(xs, series, xlabel, ylabel, top=1.0):
     return img
 
 
-def write_png(path, img):
-    """A BGR image as PNG, written to a temp file, then renamed (an interrupted run leaves no half picture)."""
-    import cv2
-    ok, data = cv2.imencode(".png", img)
-    if not ok:
-        raise RuntimeError(f"OpenCV could not encode the picture {path}")
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(path + ".tmp", "wb") as f:
-        f.write(data.tobytes())
-    os.replace(path + ".tmp", path)
-
-
 def world_figure(policy, out_dir, seed=VAL_SEED, t=20):
     """The paper's qualitative figure: ground truth, Current Reconstruction and Future Prediction, RGB and depth,
     both views, at step t of an expert episode of a validation seed, written as out_dir/world.png; the decoded
@@ -639,6 +591,18 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, shift="standard", 
     return rows
 
 
+def _accumulate(sums, key, x, mask):
+    """sums[key] += [sum of x over mask, pixels in mask]."""
+    entry = sums.setdefault(key, [0.0, 0])
+    entry[0] += float((x * mask).sum())
+    entry[1] += int(mask.expand_as(x).sum())
+
+
+def _mean(sums, key):
+    """The mean that _accumulate gathered under key (0 over no pixels)."""
+    return sums[key][0] / max(sums[key][1], 1)
+
+
 def feature_change(policy, shifts=("camera", "light", "background"), episodes=20, seed=VAL_SEED, tasks=1):
     """How far a shift moves the policy, on the first frame of the same validation seeds (same layout and state),
     levels 1-5 in turn: |f(shifted) - f(standard)| / |f(standard)| of the stem's output and of the backbone's
@@ -768,6 +732,69 @@ def latency(policy, pi05_ckpt):
         print(f"| {n} | {prefix_tokens(p.cfg)} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
 
 
+def markdown(rows):
+    """A list of dicts -> a markdown table, one column per key seen (blank where a row lacks it), floats to 3
+    significant digits."""
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    return "\n".join([f"| {' | '.join(keys)} |", "|---" * len(keys) + "|"]
+                     + [f"| {' | '.join(_cell(r[k]) if k in r else '' for k in keys)} |" for r in rows])
+
+
+def _cell(v):
+    """A markdown table cell: a float to 3 significant digits."""
+    return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+
+# ------------------------------------------------------------------ plumbing: files, threads, after training, the CLI
+def write_video(path, frames, success, fps=10):
+    import cv2
+    h, w = frames[0].shape[:2]
+    scale = max(1, 256 // h)
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w * scale, h * scale))
+    if not writer.isOpened():
+        raise RuntimeError(f"OpenCV could not open a video writer for {path}")
+    for f in frames:
+        big = cv2.resize(f[..., ::-1], (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
+        colour = (0, 200, 0) if success else (0, 0, 220)
+        cv2.putText(big, "success" if success else "failure", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, colour, 2)
+        writer.write(big)
+    writer.release()
+
+
+def write_json(path, obj):
+    """Write to a temp file, then rename: an interrupted run never leaves half a report."""
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
+def write_png(path, img):
+    """A BGR image as PNG, written to a temp file, then renamed (an interrupted run leaves no half picture)."""
+    import cv2
+    ok, data = cv2.imencode(".png", img)
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode the picture {path}")
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path + ".tmp", "wb") as f:
+        f.write(data.tobytes())
+    os.replace(path + ".tmp", path)
+
+
+def read_report(path):
+    """A report.json of evaluate (or a world_<shift>.json of --visualize --sweep), or a ValueError naming the file."""
+    try:
+        with open(path) as f:
+            report = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path} is not a readable JSON report ({e})") from e
+    need = ("rows", "sweep") if isinstance(report, dict) and "rows" in report else (
+        "run", "train_seed", "episodes", "rates", "exec_steps", *(() if "sweep" in report else ("levels",)))
+    if not isinstance(report, dict) or any(k not in report for k in need):
+        raise ValueError(f"{path} is not an evaluation report (it lacks {', '.join(need)}); write one with: "
+                         "python evaluate.py --shift all --out <folder>")
+    return report
+
+
 def report_meta(ckpt, path):
     """What a report records of the checkpoint it evaluated; compare() groups reports by "run", the variant plus
     what the run changed of the default recipe (train.run_label)."""
@@ -794,31 +821,6 @@ def free_cores(sample=0.1, stat="/proc/stat"):
     except OSError:                                                      # no /proc: the load average, if any
         busy = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
     return max(1, min(torch.get_num_threads(), n - round(busy)))
-
-
-def markdown(rows):
-    """A list of dicts -> a markdown table, one column per key seen (blank where a row lacks it), floats to 3
-    significant digits."""
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    return "\n".join([f"| {' | '.join(keys)} |", "|---" * len(keys) + "|"]
-                     + [f"| {' | '.join(_cell(r[k]) if k in r else '' for k in keys)} |" for r in rows])
-
-
-def _cell(v):
-    """A markdown table cell: a float to 3 significant digits."""
-    return f"{v:.3g}" if isinstance(v, float) else str(v)
-
-
-def _accumulate(sums, key, x, mask):
-    """sums[key] += [sum of x over mask, pixels in mask]."""
-    entry = sums.setdefault(key, [0.0, 0])
-    entry[0] += float((x * mask).sum())
-    entry[1] += int(mask.expand_as(x).sum())
-
-
-def _mean(sums, key):
-    """The mean that _accumulate gathered under key (0 over no pixels)."""
-    return sums[key][0] / max(sums[key][1], 1)
 
 
 def after_training(ckpt_path):

@@ -556,6 +556,7 @@ class Policy(nn.Module):
         return policy
 
 
+# ------------------------------------------------------------------ plumbing: checkpoint files
 CKPT_FORMAT = "gaussiandream-pp-teaching/6"
 
 

@@ -740,6 +740,7 @@ def gaussian_flow(arrays, t, th, stride):
     return flow, static, valid & (seg >= 0)
 
 
+# -------------------------------------------------------------------- plumbing: the demo cache
 def _demo_format(path):
     try:
         with np.load(path) as f:

@@ -57,37 +57,6 @@ BLOCK = 8             # compute blocks, BLOCK divides TILE_SIZE: speed only
 SH_C0, SH_C1 = 0.28209479177387814, 0.4886025119029199
 
 
-def _check(name, x, shape, like=None):
-    """Raise ValueError unless x is a finite floating tensor of `shape` (None: any size) with the dtype and device of
-    `like`."""
-    if not isinstance(x, torch.Tensor) or not x.is_floating_point():
-        raise ValueError(f"{name} must be a floating point tensor")
-    if x.dim() != len(shape) or any(s not in (None, d) for s, d in zip(shape, x.shape)):
-        want = ", ".join("?" if s is None else str(s) for s in shape)
-        raise ValueError(f"{name} must have shape ({want}), got {tuple(x.shape)}")
-    if like is not None and (x.dtype, x.device) != (like.dtype, like.device):
-        raise ValueError(f"{name} must have the dtype and device of the other inputs")
-    if not torch.isfinite(x).all():
-        raise ValueError(f"{name} contains non-finite values")
-
-
-def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                  background):
-    for name, v in (("width", width), ("height", height)):
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            raise ValueError(f"{name} must be a positive int, got {v!r}")
-    _check("means", means, (None, None, 3))
-    B, N = means.shape[:2]
-    for name, x, shape in (("quats", quats, (B, N, 4)), ("scales", scales, (B, N, 3)),
-                           ("opacities", opacities, (B, N)), ("colors", colors, (B, N, 3)),
-                           ("viewmats", viewmats, (B, 4, 4)), ("Ks", Ks, (B, 3, 3))):
-        _check(name, x, shape, means)
-    if background is not None:
-        _check("background", background, (B, 3), means)
-    if not ((Ks[:, 0, 0] > 0) & (Ks[:, 1, 1] > 0)).all():
-        raise ValueError("Ks must have positive focal lengths fx = K[0,0], fy = K[1,1]")
-
-
 # 1. Covariance -------------------------------------------------------------------------------------------------------
 
 def quat_to_rotmat(quats):
@@ -377,7 +346,38 @@ def rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, heig
     return _finish(acc.reshape(B, 5, ny * BLOCK, nx * BLOCK)[:, :, :height, :width], background)
 
 
-# The field's interchange file ---------------------------------------------------------------------------------------
+# Plumbing: input checks and the field's interchange file --------------------------------------------------------------
+
+def _check(name, x, shape, like=None):
+    """Raise ValueError unless x is a finite floating tensor of `shape` (None: any size) with the dtype and device of
+    `like`."""
+    if not isinstance(x, torch.Tensor) or not x.is_floating_point():
+        raise ValueError(f"{name} must be a floating point tensor")
+    if x.dim() != len(shape) or any(s not in (None, d) for s, d in zip(shape, x.shape)):
+        want = ", ".join("?" if s is None else str(s) for s in shape)
+        raise ValueError(f"{name} must have shape ({want}), got {tuple(x.shape)}")
+    if like is not None and (x.dtype, x.device) != (like.dtype, like.device):
+        raise ValueError(f"{name} must have the dtype and device of the other inputs")
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{name} contains non-finite values")
+
+
+def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                  background):
+    for name, v in (("width", width), ("height", height)):
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise ValueError(f"{name} must be a positive int, got {v!r}")
+    _check("means", means, (None, None, 3))
+    B, N = means.shape[:2]
+    for name, x, shape in (("quats", quats, (B, N, 4)), ("scales", scales, (B, N, 3)),
+                           ("opacities", opacities, (B, N)), ("colors", colors, (B, N, 3)),
+                           ("viewmats", viewmats, (B, 4, 4)), ("Ks", Ks, (B, 3, 3))):
+        _check(name, x, shape, means)
+    if background is not None:
+        _check("background", background, (B, 3), means)
+    if not ((Ks[:, 0, 0] > 0) & (Ks[:, 1, 1] > 0)).all():
+        raise ValueError("Ks must have positive focal lengths fx = K[0,0], fy = K[1,1]")
+
 
 PLY_PROPERTIES = ("x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
                   "scale_2", "rot_0", "rot_1", "rot_2", "rot_3")   # INRIA 3DGS's save_ply at SH degree 0

@@ -108,14 +108,6 @@ class TrainConfig:
 # same scene whose seeds (500,000+) no fine-tuning demo or evaluation episode uses.
 BASE = {"variant": "pi05", "from_scratch": True, "target_readout": True, "episodes": 800, "data_seed": 500_000,
         "steps": 12000, "lr": 1e-3, "warmup": 200, "eval_episodes": 0, "out": "runs/base"}
-TINY = {"from_scratch": True, "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2,
-        "render_horizons": 2, "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0, "out": "runs/tiny",  # TrainConfig
-        "d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # model.ModelConfig
-NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every", "base",
-              "base_sha256")
-HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "field_size", "field_dim",
-             "depth_init", "scale_log_range")
-TOKENS_ONLY = ("n_state_tokens", "n_pred_tokens", "horizons", "fresh_lr_scale")
 NEW_PARTS = ("world.", "head.")  # names of the parts a pi05 base lacks: the world tokens and the head
 
 
@@ -244,116 +236,7 @@ def update_ema(ema, policy, decay):
             e.copy_(e * d + p * (1 - d) if e.is_floating_point() else p)
 
 
-def rng_streams(cfg, rank):
-    """The run's random streams, apart so that arms with and without a head draw the same batches and flow noise:
-    "batch" (batches, augmentation), "render" (the head's rendered views and horizons) and torch's global stream
-    (flow noise and times), seeded here, after the initialisation, so the fresh parameters' draws do not move it."""
-    torch.manual_seed(int(np.random.SeedSequence([cfg.seed, rank, 2]).generate_state(1)[0]))
-    return {"batch": np.random.default_rng([cfg.seed, rank, 0]), "render": np.random.default_rng([cfg.seed, rank, 1])}
-
-
-def checkpoint(cfg, mcfg, weights, policy, ema, opt, step, streams, device):
-    """The checkpoint dict: everything that rebuilds the run (model.Policy.from_checkpoint) or continues it
-    bit-exactly (--resume: the optimiser and every random stream)."""
-    return {"model_config": asdict(mcfg), "train_config": asdict(cfg), "loss_weights": asdict(weights),
-            "run": run_label(cfg, mcfg, weights), "model": policy.state_dict(), "ema": ema.state_dict(),
-            "optimizer": opt.state_dict(), "step": step,
-            "rng": {"numpy": streams["batch"].bit_generator.state, "render": streams["render"].bit_generator.state,
-                    "torch": torch.get_rng_state(),
-                    "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None}}
-
-
-def resumed_config(prior, cfg, ckpt_path):
-    """The TrainConfig and LossWeights a checkpoint was trained with; only steps and device come from cfg."""
-    if set(prior["train_config"]) != {f.name for f in fields(TrainConfig)}:
-        raise ValueError(f"{ckpt_path} was trained by other code (its training settings differ from "
-                         f"TrainConfig's fields); retrain without --resume")
-    cfg = replace(TrainConfig(**prior["train_config"]), steps=cfg.steps, device=cfg.device)
-    return cfg, losses.LossWeights(**prior["loss_weights"])
-
-
-def restore(prior, policy, opt, cfg, rank, n_ranks, device, streams):
-    """Load a checkpoint's weights and optimiser state; returns the random streams to continue with. One process
-    replays its saved streams, so the run goes on as if unbroken; under DDP only rank 0's were saved, so each rank
-    starts fresh ones (not a replay of step 0's batches)."""
-    policy.load_state_dict(prior["model"])
-    opt.load_state_dict(prior["optimizer"])
-    if n_ranks > 1:
-        streams = {"batch": np.random.default_rng([cfg.seed, rank, 0, prior["step"]]),
-                   "render": np.random.default_rng([cfg.seed, rank, 1, prior["step"]])}
-        torch.manual_seed(int(streams["batch"].integers(2 ** 62)))
-        return streams
-    rng = prior["rng"]
-    streams["batch"].bit_generator.state = rng["numpy"]
-    streams["render"].bit_generator.state = rng["render"] if "render" in rng else rng["world"]  # its name until #47
-    torch.set_rng_state(rng["torch"])
-    if device.type == "cuda" and rng["cuda"] is not None:
-        torch.cuda.set_rng_state_all(rng["cuda"])
-    return streams
-
-
-def distributed(cfg):
-    """Under torchrun (RANK, WORLD_SIZE, LOCAL_RANK in the environment) join the process group, as nanoGPT does:
-    gloo on CPU, nccl on CUDA, one GPU per local rank. Returns (rank, number of ranks, device)."""
-    device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    n_ranks = int(os.environ.get("WORLD_SIZE", "1"))
-    if cfg.batch_size % n_ranks or cfg.render_batch > cfg.batch_size // n_ranks:
-        raise ValueError(f"batch_size {cfg.batch_size} must split evenly over the {n_ranks} processes, each with at "
-                         f"least render_batch {cfg.render_batch} samples")
-    if n_ranks == 1:
-        return 0, 1, device
-    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
-    if device.type == "cuda":
-        if local >= torch.cuda.device_count():
-            raise RuntimeError(f"LOCAL_RANK {local} but only {torch.cuda.device_count()} GPUs; use "
-                               f"--nproc_per_node <= {torch.cuda.device_count()} or --device cpu")
-        device = torch.device("cuda", local)
-        torch.cuda.set_device(device)
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=rank, world_size=n_ranks)
-    return rank, n_ranks, device
-
-
-def silent(*args, **kwargs):
-    """print's stand-in on the ranks that do not log."""
-
-
-def wrap_ddp(policy):
-    """DDP broadcasts rank 0's weights, then averages gradients every step. Unused parameters are allowed: a step
-    whose sampled horizons all fall past the episode's end leaves part of the head without a gradient. A rank
-    that stops (a non-finite loss) makes torchrun stop the others."""
-    return torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
-
-
 # ------------------------------------------------------------------ data: demos, batches, world targets
-def collect_demos(cfg, rank=0, n_ranks=1, episodes=None):
-    """The run's demo files, collected if missing (rank 0 first: one writer for the cache). The cache has one
-    folder per camera setting and task set, so runs that differ in them never share demos."""
-    out_dir = cfg.data_dir or ("data/demos" + ("" if cfg.camera_jitter else "_fixed")
-                               + ("" if cfg.tasks == 1 else f"_{cfg.tasks}tasks"))
-    if rank > 0:
-        dist.barrier()                                                   # until rank 0 has collected them
-    files = sim.collect(episodes or cfg.episodes, seed=cfg.data_seed, out_dir=out_dir,
-                        camera_jitter=cfg.camera_jitter, tasks=cfg.tasks, verbose=rank == 0)
-    if rank == 0 and n_ranks > 1:
-        dist.barrier()                                                   # the other ranks now read the cache
-    return files
-
-
-def model_config(cfg, prior, base, files, model_fields):
-    """The run's ModelConfig: a resumed checkpoint's; fine-tuning, the base's architecture with this variant's new
-    parts (fine_tune_config); from scratch, model_fields with the vocabulary of the demos' instructions."""
-    if prior is not None:
-        mcfg = model.ModelConfig(**prior["model_config"])
-    elif base is not None:
-        mcfg = fine_tune_config(base, cfg.variant, model_fields)
-    else:
-        vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
-        mcfg = model.ModelConfig(**{**model_fields, "variant": cfg.variant, "vocab": vocab})
-    check_together(cfg, mcfg)
-    return mcfg
-
-
 class Demos:
     """All demo steps in memory, and the batches (policy inputs + world supervision targets) drawn from them."""
 
@@ -474,12 +357,53 @@ def blocks(x, size):
     return x.reshape(*x.shape[:-2], size, x.shape[-2] // size, size, x.shape[-1] // size)
 
 
-def to_device(obj, device):
-    if torch.is_tensor(obj):
-        return obj.to(device, non_blocking=True)
-    if isinstance(obj, dict):
-        return {k: to_device(v, device) for k, v in obj.items()}
-    return obj
+# ------------------------------------------------------------------ plumbing: resume, DDP, setup, base IO, bench, CLI
+def rng_streams(cfg, rank):
+    """The run's random streams, apart so that arms with and without a head draw the same batches and flow noise:
+    "batch" (batches, augmentation), "render" (the head's rendered views and horizons) and torch's global stream
+    (flow noise and times), seeded here, after the initialisation, so the fresh parameters' draws do not move it."""
+    torch.manual_seed(int(np.random.SeedSequence([cfg.seed, rank, 2]).generate_state(1)[0]))
+    return {"batch": np.random.default_rng([cfg.seed, rank, 0]), "render": np.random.default_rng([cfg.seed, rank, 1])}
+
+
+def checkpoint(cfg, mcfg, weights, policy, ema, opt, step, streams, device):
+    """The checkpoint dict: everything that rebuilds the run (model.Policy.from_checkpoint) or continues it
+    bit-exactly (--resume: the optimiser and every random stream)."""
+    return {"model_config": asdict(mcfg), "train_config": asdict(cfg), "loss_weights": asdict(weights),
+            "run": run_label(cfg, mcfg, weights), "model": policy.state_dict(), "ema": ema.state_dict(),
+            "optimizer": opt.state_dict(), "step": step,
+            "rng": {"numpy": streams["batch"].bit_generator.state, "render": streams["render"].bit_generator.state,
+                    "torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state_all() if device.type == "cuda" else None}}
+
+
+def resumed_config(prior, cfg, ckpt_path):
+    """The TrainConfig and LossWeights a checkpoint was trained with; only steps and device come from cfg."""
+    if set(prior["train_config"]) != {f.name for f in fields(TrainConfig)}:
+        raise ValueError(f"{ckpt_path} was trained by other code (its training settings differ from "
+                         f"TrainConfig's fields); retrain without --resume")
+    cfg = replace(TrainConfig(**prior["train_config"]), steps=cfg.steps, device=cfg.device)
+    return cfg, losses.LossWeights(**prior["loss_weights"])
+
+
+def restore(prior, policy, opt, cfg, rank, n_ranks, device, streams):
+    """Load a checkpoint's weights and optimiser state; returns the random streams to continue with. One process
+    replays its saved streams, so the run goes on as if unbroken; under DDP only rank 0's were saved, so each rank
+    starts fresh ones (not a replay of step 0's batches)."""
+    policy.load_state_dict(prior["model"])
+    opt.load_state_dict(prior["optimizer"])
+    if n_ranks > 1:
+        streams = {"batch": np.random.default_rng([cfg.seed, rank, 0, prior["step"]]),
+                   "render": np.random.default_rng([cfg.seed, rank, 1, prior["step"]])}
+        torch.manual_seed(int(streams["batch"].integers(2 ** 62)))
+        return streams
+    rng = prior["rng"]
+    streams["batch"].bit_generator.state = rng["numpy"]
+    streams["render"].bit_generator.state = rng["render"] if "render" in rng else rng["world"]  # its name until #47
+    torch.set_rng_state(rng["torch"])
+    if device.type == "cuda" and rng["cuda"] is not None:
+        torch.cuda.set_rng_state_all(rng["cuda"])
+    return streams
 
 
 def save_checkpoint(path, **ckpt):
@@ -491,7 +415,89 @@ def save_checkpoint(path, **ckpt):
     os.replace(tmp, path)
 
 
-# ------------------------------------------------------------------ the base (stage 1) and the files a run writes
+def distributed(cfg):
+    """Under torchrun (RANK, WORLD_SIZE, LOCAL_RANK in the environment) join the process group, as nanoGPT does:
+    gloo on CPU, nccl on CUDA, one GPU per local rank. Returns (rank, number of ranks, device)."""
+    device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    n_ranks = int(os.environ.get("WORLD_SIZE", "1"))
+    if cfg.batch_size % n_ranks or cfg.render_batch > cfg.batch_size // n_ranks:
+        raise ValueError(f"batch_size {cfg.batch_size} must split evenly over the {n_ranks} processes, each with at "
+                         f"least render_batch {cfg.render_batch} samples")
+    if n_ranks == 1:
+        return 0, 1, device
+    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    if device.type == "cuda":
+        if local >= torch.cuda.device_count():
+            raise RuntimeError(f"LOCAL_RANK {local} but only {torch.cuda.device_count()} GPUs; use "
+                               f"--nproc_per_node <= {torch.cuda.device_count()} or --device cpu")
+        device = torch.device("cuda", local)
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=rank, world_size=n_ranks)
+    return rank, n_ranks, device
+
+
+def silent(*args, **kwargs):
+    """print's stand-in on the ranks that do not log."""
+
+
+def wrap_ddp(policy):
+    """DDP broadcasts rank 0's weights, then averages gradients every step. Unused parameters are allowed: a step
+    whose sampled horizons all fall past the episode's end leaves part of the head without a gradient. A rank
+    that stops (a non-finite loss) makes torchrun stop the others."""
+    return torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
+
+
+def collect_demos(cfg, rank=0, n_ranks=1, episodes=None):
+    """The run's demo files, collected if missing (rank 0 first: one writer for the cache). The cache has one
+    folder per camera setting and task set, so runs that differ in them never share demos."""
+    out_dir = cfg.data_dir or ("data/demos" + ("" if cfg.camera_jitter else "_fixed")
+                               + ("" if cfg.tasks == 1 else f"_{cfg.tasks}tasks"))
+    if rank > 0:
+        dist.barrier()                                                   # until rank 0 has collected them
+    files = sim.collect(episodes or cfg.episodes, seed=cfg.data_seed, out_dir=out_dir,
+                        camera_jitter=cfg.camera_jitter, tasks=cfg.tasks, verbose=rank == 0)
+    if rank == 0 and n_ranks > 1:
+        dist.barrier()                                                   # the other ranks now read the cache
+    return files
+
+
+def model_config(cfg, prior, base, files, model_fields):
+    """The run's ModelConfig: a resumed checkpoint's; fine-tuning, the base's architecture with this variant's new
+    parts (fine_tune_config); from scratch, model_fields with the vocabulary of the demos' instructions."""
+    if prior is not None:
+        mcfg = model.ModelConfig(**prior["model_config"])
+    elif base is not None:
+        mcfg = fine_tune_config(base, cfg.variant, model_fields)
+    else:
+        vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
+        mcfg = model.ModelConfig(**{**model_fields, "variant": cfg.variant, "vocab": vocab})
+    check_together(cfg, mcfg)
+    return mcfg
+
+
+def check_together(cfg, mcfg):
+    """What TrainConfig cannot check alone: the views, rendered horizons and size must exist in model and scene."""
+    if mcfg.n_views != len(sim.VIEWS):
+        raise ValueError(f"n_views must be {len(sim.VIEWS)} (the scene's views {', '.join(sim.VIEWS)}), "
+                         f"got {mcfg.n_views}")
+    if cfg.render_views > mcfg.n_views:
+        raise ValueError(f"render_views must be in 1..{mcfg.n_views} (the views), got {cfg.render_views}")
+    if cfg.render_horizons > mcfg.n_pred_tokens:
+        raise ValueError(f"render_horizons must be in 1..{mcfg.n_pred_tokens} (the horizons), "
+                         f"got {cfg.render_horizons}")
+    if mcfg.image_size % cfg.render_size:
+        raise ValueError(f"render_size must divide image_size {mcfg.image_size}, got {cfg.render_size}")
+
+
+def to_device(obj, device):
+    if torch.is_tensor(obj):
+        return obj.to(device, non_blocking=True)
+    if isinstance(obj, dict):
+        return {k: to_device(v, device) for k, v in obj.items()}
+    return obj
+
+
 REMAKE_BASE = "python train.py --make-base"
 
 
@@ -563,18 +569,12 @@ def write_policy(ckpt_path, path, **more):
         return hashlib.sha256(f.read()).hexdigest()
 
 
-def check_together(cfg, mcfg):
-    """What TrainConfig cannot check alone: the views, rendered horizons and size must exist in model and scene."""
-    if mcfg.n_views != len(sim.VIEWS):
-        raise ValueError(f"n_views must be {len(sim.VIEWS)} (the scene's views {', '.join(sim.VIEWS)}), "
-                         f"got {mcfg.n_views}")
-    if cfg.render_views > mcfg.n_views:
-        raise ValueError(f"render_views must be in 1..{mcfg.n_views} (the views), got {cfg.render_views}")
-    if cfg.render_horizons > mcfg.n_pred_tokens:
-        raise ValueError(f"render_horizons must be in 1..{mcfg.n_pred_tokens} (the horizons), "
-                         f"got {cfg.render_horizons}")
-    if mcfg.image_size % cfg.render_size:
-        raise ValueError(f"render_size must divide image_size {mcfg.image_size}, got {cfg.render_size}")
+# Settings outside the recipe (run_label leaves them out), and those that only a head or the world tokens read
+NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every", "base",
+              "base_sha256")
+HEAD_ONLY = ("render_batch", "render_horizons", "render_views", "render_size", "field_size", "field_dim",
+             "depth_init", "scale_log_range")
+TOKENS_ONLY = ("n_state_tokens", "n_pred_tokens", "horizons", "fresh_lr_scale")
 
 
 def run_label(cfg, mcfg, weights):
@@ -622,7 +622,12 @@ def bench(cfg, weights, model_fields, variants, steps=20):
               f"| {np.median(times[label]) / base:.2f} |")
 
 
-# ------------------------------------------------------------------ command line: one flag per dataclass field
+# --tiny, the smoke preset that runs in seconds (the tests use it)
+TINY = {"from_scratch": True, "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2,
+        "render_horizons": 2, "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0, "out": "runs/tiny",  # TrainConfig
+        "d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # model.ModelConfig
+
+
 def field_help(cls):
     """{field: its trailing comment} read from the dataclass's source: the comments are the documentation."""
     return dict(re.findall(r"^\s+(\w+): [^#\n]*#\s*(.*)$", inspect.getsource(cls), re.M))
