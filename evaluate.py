@@ -895,6 +895,13 @@ def parse_args(argv=None):
                    "(baseline variant first), write --chart if given, then stop")
     p.add_argument("--chart", default="", help="bar chart PNG written by --compare")
     args = p.parse_args(argv)
+    check_args(p, args)
+    return args
+
+
+def check_args(p, args):
+    """parse_args' checks of the values given: p.error (exit 2, one line) names the first bad one; --strengths
+    becomes a list of numbers."""
     if args.shift != "all" and args.shift not in sim.SHIFTS:
         p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
     if args.sweep is not None and args.sweep not in sim.SHIFTS[1:]:
@@ -923,7 +930,6 @@ def parse_args(argv=None):
         check_out(args.out or ".")
     except ValueError as e:
         p.error(str(e))
-    return args
 
 
 def main(argv=None):

@@ -408,9 +408,10 @@ class WorldHead(nn.Module):
         delta = out[..., :3]  # (B, Hn, N, 3) metres, eq:future_residual
         gate = torch.sigmoid(out[..., 3]) if cfg.gating else None  # (B, Hn, N) m in [0,1]; None: m = 1
         motion = delta if gate is None else gate[..., None] * delta  # (B, Hn, N, 3) m * delta_mu
-        world["future"] = {"means": world["means"][:, None] + motion,  # eq:future_center
-                           **{k: per_slot(world[k], Hn) for k in ("quats", "scales", "opacities", "sh")},  # inherited,
-                           "delta": delta, "gate": gate, "motion": motion}  # eq:future_world
+        # the means move (eq:future_center), the other attributes are inherited (eq:future_world)
+        world["future"] = {"means": world["means"][:, None] + motion,
+                           **{k: per_slot(world[k], Hn) for k in ("quats", "scales", "opacities", "sh")},
+                           "delta": delta, "gate": gate, "motion": motion}
         return world
 
 
