@@ -399,7 +399,7 @@ def restore(prior, policy, opt, cfg, rank, n_ranks, device, streams):
         return streams
     rng = prior["rng"]
     streams["batch"].bit_generator.state = rng["numpy"]
-    streams["render"].bit_generator.state = rng["render"] if "render" in rng else rng["world"]  # its name until #47
+    streams["render"].bit_generator.state = rng["render"]
     torch.set_rng_state(rng["torch"])
     if device.type == "cuda" and rng["cuda"] is not None:
         torch.cuda.set_rng_state_all(rng["cuda"])
