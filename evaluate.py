@@ -53,7 +53,8 @@ def wilson(successes, n, z=1.96):
 
 
 def obs_to_batch(obs, device):
-    """Env observations (a list) -> the policy's batch (images float in [0,1], (B,V,3,H,W))."""
+    """Env observations (a list) -> the policy's batch (images float in [0,1], (B,V,3,H,W)). K and viewmat are the
+    cameras as they are, a shifted agentview's too: the world tokens read the true calibration (pi05 reads none)."""
     x = {k: torch.from_numpy(np.stack([o[k] for o in obs])).to(device) for k in ("rgb", "state", "K", "viewmat")}
     return {"rgb": x["rgb"].permute(0, 1, 4, 2, 3).float().div(255), "state": x["state"],
             "instruction": [o["instruction"] for o in obs], "K": x["K"], "viewmat": x["viewmat"]}

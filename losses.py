@@ -122,7 +122,7 @@ def current_loss(world, tgt, w, rasterize=splat.rasterize):
              "depth": masked_mean((depth - tgt["depth"]).abs(), tgt["valid"]),
              "depth_map": masked_mean((world["depth"] - tgt["gauss_depth"]).abs(), tgt["gauss_valid"]),
              "alpha": masked_mean(1 - alpha, tgt["valid"]),
-             "reg": F.relu(world["scales"] - w.reg_scale).mean() / w.reg_scale}
+             "reg": F.relu(world["scales"] - w.reg_scale).mean() / w.reg_scale}  # this code's form: no paper one
     loss = w.rgb * terms["rgb"] + w.depth * (terms["depth"] + terms["depth_map"]) + w.alpha * terms["alpha"] \
         + w.reg * terms["reg"]
     return loss, terms, (rgb, depth, alpha)

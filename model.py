@@ -44,7 +44,7 @@ class ModelConfig:
     stem_layers: int = 4            # stride-2 3x3 convs in the stem: image_size / 2**stem_layers tokens per side
     vocab: tuple = (PAD, UNK)       # word vocabulary (Tokenizer.build), index 0 pad, 1 unk
     max_text_len: int = 16          # language tokens (longer instructions are truncated)
-    n_state_tokens: int = 16        # N_s World State Tokens, a perfect square (sqrt x sqrt spatial grid)
+    n_state_tokens: int = 16        # N_s World State Tokens, a perfect square; with N_p 20 of the 68 prefix tokens
     n_pred_tokens: int = 4          # N_p World Prediction Tokens, one per horizon slot
     horizons: tuple = (2, 4, 6, 8)  # prediction horizons in control steps, len == n_pred_tokens
     field_size: int = 16            # Gaussians per view side, pixel-aligned with the image
@@ -284,7 +284,8 @@ class WorldTokens(nn.Module):
 
 class ActionExpert(nn.Module):
     """pi0/pi0.5 Action Expert (eq:world_conditioned_action): a robot-state token and H_a noisy action tokens; each
-    layer's queries attend to [backbone K/V of that layer, expert K/V]. World tokens reach it only through this
+    layer's queries attend to [backbone K/V of that layer, expert K/V], so it never reads the backbone's final
+    H^S/H^P (its last block's output and final norm serve only the head). World tokens reach it only through this
     attention: no world-to-action projector. Teaching scale: width d_expert instead of pi0's 300M-parameter Gemma."""
 
     def __init__(self, cfg):
@@ -369,7 +370,8 @@ class WorldHead(nn.Module):
         self.img_proj = nn.Conv2d(cfg.stem_channels, C, 1)  # f^img for H_app
         self.current = GaussianDecoder(cfg)
         if cfg.has_future:
-            self.horizon_emb = nn.Parameter(torch.randn(cfg.n_pred_tokens, d) * cfg.init_std)  # e_h
+            # e_h: the horizon is encoded twice, here and in Z^P's sinusoid (WorldTokens)
+            self.horizon_emb = nn.Parameter(torch.randn(cfg.n_pred_tokens, d) * cfg.init_std)
             self.pred_proj = nn.Linear(d, C)
             if cfg.variant == "uncoupled":
                 self.future = GaussianDecoder(cfg)  # each horizon regenerates its own Gaussians (depth on current rays)
