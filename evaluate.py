@@ -149,9 +149,9 @@ def run_conditions(policy, conditions, episodes, seed, exec_steps, out_dir, vide
         for ep in done:
             records.append({"seed": ep.seed, "shift": shift, "strength": ep.strength, "task": list(ep.task),
                             "success": bool(ep.info["success"]), "outcome": ep.info["outcome"], "steps": ep.steps})
-            if ep.frames:
-                tag = shift if len(strengths) > 1 or shift == "standard" else f"{shift}{ep.strength:g}"
-                write_video(os.path.join(out_dir, f"{tag}_{ep.seed}.mp4"), ep.frames, ep.info["success"])
+            if ep.frames:                                                # e.g. camera1.5_1000000.mp4
+                write_video(os.path.join(out_dir, f"{name.replace(' ', '')}_{ep.seed}.mp4"), ep.frames,
+                            ep.info["success"])
         if progress:
             print("" if tty else counter(name, done, episodes), flush=True)
     for env in envs:
@@ -187,14 +187,11 @@ def summary(records):
 def print_table(report):
     """The report's table: per condition its success, interval, per-level success and outcome counts; with more
     than one task, then each task's success and wrong-target shares over all conditions."""
-    levels = [str(x) for x in report["levels"]]
-    print("| condition | success | 95% CI | episodes | " + " | ".join(f"L{x}" for x in levels)
-          + " | " + " | ".join(sim.OUTCOMES) + " |\n" + "|---" * (4 + len(levels) + len(sim.OUTCOMES)) + "|")
-    for shift, r in report["rates"].items():
-        name = "**Overall**" if shift == "overall" else shift
-        per = [f"{100 * r['levels'][x]:.0f}" if x in r["levels"] else "" for x in levels]
-        print(f"| {name} | {100 * r['success']:.1f} | {100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f} | "
-              f"{r['episodes']} | " + " | ".join(per + [str(r["outcomes"][o]) for o in sim.OUTCOMES]) + " |")
+    rows = [{"condition": "**Overall**" if shift == "overall" else shift, "success": f"{100 * r['success']:.1f}",
+             "95% CI": f"{100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f}", "episodes": r["episodes"],
+             **{f"L{x}": f"{100 * r['levels'][str(x)]:.0f}" if str(x) in r["levels"] else "" for x in report["levels"]},
+             **{f"#{o}": n for o, n in r["outcomes"].items()}} for shift, r in report["rates"].items()]
+    print(markdown(rows))
     tasks = list(dict.fromkeys(tuple(e["task"]) for e in report["episodes"]))
     if len(tasks) > 1:                                                   # grounding: which task went wrong how
         rows = []
@@ -218,7 +215,8 @@ def compare(paths, chart=None):
     protocol = {(tuple(r["levels"]), r["exec_steps"]) for r in reports}
     if len(protocol) > 1:
         raise ValueError(f"reports of different protocols (levels, exec_steps) {sorted(protocol)} cannot be pooled")
-    variants = list(dict.fromkeys(r["run"] for r in reports))           # first-seen order
+    by_seed = runs_by_seed(reports)
+    variants = list(by_seed)
     shifts = [s for s in [*sim.SHIFTS, "overall"] if all(s in r["rates"] for r in reports)]
     pooled = [x for x in shifts if x not in ("standard", "overall")] or ["standard"]  # as evaluate() pools
     cell = {}
@@ -228,17 +226,13 @@ def compare(paths, chart=None):
             kept = pooled if s == "overall" else [s]
             eps = [e["success"] for r in mine for e in r["episodes"] if e["shift"] in kept]
             cell[v, s] = (np.mean([r["rates"][s]["success"] for r in mine]), *wilson(sum(eps), len(eps)), len(eps))
-    by_seed = {v: {r["train_seed"]: r for r in reports if r["run"] == v} for v in variants}
-    twice = [v for v in variants if len(by_seed[v]) < sum(r["run"] == v for r in reports)]
-    if twice:
-        raise ValueError(f"{twice[0]!r} has two reports of one training seed: pass each run once")
     pairs = {v: sorted(set(by_seed[variants[0]]) & set(by_seed[v])) for v in variants[1:]}
     if len(variants) > 1 and not pairs[variants[-1]]:
         raise ValueError(f"{variants[-1]!r} and {variants[0]!r} share no training seed: nothing to pair")
 
     def diff(v, s):                                                      # label v minus the first, paired by seed
-        return paired([by_seed[v][k]["rates"][s]["success"] - by_seed[variants[0]][k]["rates"][s]["success"]
-                       for k in pairs[v]])
+        return mean_se([by_seed[v][k]["rates"][s]["success"] - by_seed[variants[0]][k]["rates"][s]["success"]
+                        for k in pairs[v]], sign=True)
     lines = main_table(cell, variants, shifts, {v: len(by_seed[v]) for v in variants}, pairs, diff)
     if len(variants) > 2:                        # the ablation table: every label against the first, paired by seed
         lines += ["", f"| minus {variants[0]}, paired by seed | seeds | " + " | ".join(shifts) + " |",
@@ -250,13 +244,14 @@ def compare(paths, chart=None):
     return "\n".join(lines)
 
 
-def paired(d):
-    """Paired differences (fractions) -> "mean +- standard error" in points ("-" for none)."""
-    d = 100 * np.array(d)
-    if not len(d):
-        return "-"
-    mean = round(d.mean(), 1) + 0.0                                      # + 0.0: -0.0 prints as +0.0
-    return f"{mean:+.1f}" + (f" +- {d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else "")
+def runs_by_seed(reports):
+    """{run label: {training seed: report}}, labels in first-seen order; a ValueError for a seed given twice."""
+    runs = {}
+    for r in reports:
+        if r["train_seed"] in runs.setdefault(r["run"], {}):
+            raise ValueError(f"{r['run']!r} has two reports of one training seed: pass each run once")
+        runs[r["run"]][r["train_seed"]] = r
+    return runs
 
 
 def main_table(cell, variants, shifts, seeds, pairs, diff):
@@ -339,8 +334,8 @@ def curves(reports, chart=None):
     if len(grid) > 1 or None in {g[0] for g in grid}:
         raise ValueError(f"sweep reports of one shift and one grid are needed, got {sorted(grid, key=str)}")
     (shift, strengths), = grid
-    variants = list(dict.fromkeys(r["run"] for r in reports))
-    runs = {v: {r["train_seed"]: r for r in reports if r["run"] == v} for v in variants}
+    runs = runs_by_seed(reports)
+    variants = list(runs)
     first, last = variants[0], variants[-1]
     seeds = sorted(set(runs[first]) & set(runs[last]))
     for k in seeds:                                                      # paired arms ran the same episodes
@@ -353,7 +348,7 @@ def curves(reports, chart=None):
              + f" | {last} - {first} (paired, {len(seeds)} seeds) |", "|---" * (len(variants) + 2) + "|"]
     for i, x in enumerate(strengths):
         cells = [mean_se([success[v][k][i] for k in runs[v]]) for v in variants]
-        diff = paired([success[last][k][i] - success[first][k][i] for k in seeds])
+        diff = mean_se([success[last][k][i] - success[first][k][i] for k in seeds], sign=True)
         lines.append(f"| {x:g} | " + " | ".join(cells) + f" | {diff} |")
     measures = {"s50": s50, "normalised area": normalised_area}
     lines += ["", "| summary | " + " | ".join(variants) + f" | {last} - {first} (paired) |",
@@ -409,8 +404,8 @@ def s50(xs, y):
 
 
 def normalised_area(xs, y):
-    """The mean of success / standard success y / y[0] over [0, xs[-1]] (trapezoids)."""
-    return np.trapezoid(y / y[0], xs) / xs[-1]
+    """The mean of success / standard success y / y[0] over [0, xs[-1]] (trapezoids); nan without standard success."""
+    return np.trapezoid(y / y[0], xs) / xs[-1] if y[0] > 0 else float("nan")
 
 
 def se(rows):
@@ -420,11 +415,14 @@ def se(rows):
 
 
 def mean_se(values, scale=100, sign=False, digits=None):
-    """"mean +- standard error" of values (times scale: 100 prints fractions as points)."""
+    """"mean +- standard error" of values ("-" for none) times scale (100: fractions as points); sign: with its
+    sign, as a paired difference."""
     v = np.asarray(values, float) * scale
+    if not len(v):
+        return "-"
     d = (1 if scale == 100 else 2) if digits is None else digits
-    mean = f"{v.mean():+.{d}f}" if sign else f"{v.mean():.{d}f}"
-    return mean + (f" +- {float(se(v)):.{d}f}" if len(v) > 1 else "")
+    mean = round(float(v.mean()), d) + 0.0                               # + 0.0: -0.0 prints as 0.0
+    return (f"{mean:+.{d}f}" if sign else f"{mean:.{d}f}") + (f" +- {float(se(v)):.{d}f}" if len(v) > 1 else "")
 
 
 def draw_curves(xs, series, xlabel, ylabel, top=1.0):
@@ -936,10 +934,7 @@ def check_args(p, args):
 def main(argv=None):
     args = parse_args(argv)
     if args.compare:
-        missing = [r for r in args.compare if not os.path.exists(r)]
         try:
-            if missing:
-                raise ValueError(f"no report at {', '.join(missing)}; write one with: python evaluate.py --shift all")
             print(compare(args.compare, args.chart))
         except ValueError as e:
             print(f"evaluate.py: error: {e}", file=sys.stderr)
@@ -964,18 +959,14 @@ def main(argv=None):
         policy = model.Policy.from_checkpoint(ckpt)
         if args.exec_steps > policy.cfg.chunk:
             raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk length), got {args.exec_steps}")
-        if args.visualize and args.sweep:                                # the decoded world along the curve
-            rows = [{"strength": x, **r} for x in args.strengths
+        if args.visualize:                                               # along the sweep: the world's errors alone
+            if not args.sweep:
+                print("figure:", world_figure(policy, out), "and the decoded Gaussians as .ply files beside it")
+            rows = [{**({"strength": x} if args.sweep else {}), **r} for x in (args.strengths if args.sweep else [0])
                     for r in world_metrics(policy, shift=args.sweep if x else "standard", strength=x or 1)]
-            write_json(os.path.join(out, f"world_{args.sweep}.json"), {"ckpt": args.ckpt, "sweep": args.sweep,
-                                                                       "train_seed": ckpt["train_config"]["seed"],
-                                                                       "rows": rows})
-            print(markdown(rows))
-            return 0
-        if args.visualize:
-            print("figure:", world_figure(policy, out), "and the decoded Gaussians as .ply files beside it")
-            rows = world_metrics(policy)
-            write_json(os.path.join(out, "world.json"), {"ckpt": args.ckpt, "rows": rows})  # for the tables
+            write_json(os.path.join(out, f"world_{args.sweep}.json" if args.sweep else "world.json"),
+                       {"ckpt": args.ckpt, "train_seed": ckpt["train_config"]["seed"], "rows": rows,
+                        **({"sweep": args.sweep} if args.sweep else {})})
             print(markdown(rows))
             return 0
     except (FileNotFoundError, ValueError) as e:

@@ -2240,9 +2240,12 @@ def test_a_sweep_runs_each_strength_on_the_same_episodes_and_its_curves_pair_by_
                           "0", "--out", str(tmp_path / "one")]) == 0
     assert [e["strength"] for e in json.load(open(tmp_path / "one" / "report.json"))["episodes"]] == [1.25]
     capsys.readouterr()
+    twice = [str(tmp_path / "s0" / "report.json"), str(tmp_path / "s1" / "report.json")]
+    assert evaluate.main(["--compare", *twice]) == 2 and "two reports of one training seed" in capsys.readouterr().err
+    seed1 = json.load(open(twice[1]))
+    evaluate.write_json(twice[1], {**seed1, "train_seed": 1})            # as a run of training seed 1
     chart = tmp_path / "curves" / "camera.png"
-    assert evaluate.main(["--compare", str(tmp_path / "s0" / "report.json"), str(tmp_path / "s1" / "report.json"),
-                          "--chart", str(chart)]) == 0
+    assert evaluate.main(["--compare", *twice, "--chart", str(chart)]) == 0
     text = capsys.readouterr().out
     assert "| camera strength |" in text and "| s50 |" in text and "| normalised area |" in text
     assert chart.stat().st_size > 1000
