@@ -10,6 +10,7 @@ Gaussians (eq:state_decode .. eq:future_world). Rendering and losses live in spl
 the head. `load_checkpoint` and `Policy.from_checkpoint` rebuild a trained policy from a file written by train.py.
 """
 import dataclasses
+import hashlib
 import math
 import os
 import re
@@ -578,3 +579,23 @@ def load_checkpoint(path, map_location="cpu"):
         found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"checkpoint {path} has format {found!r}, this code reads {CKPT_FORMAT!r}; {retrain}")
     return ckpt
+
+
+def save_checkpoint(path, **ckpt):
+    """Write to a temp file, then rename: an interrupted run keeps the last complete checkpoint. Everything in it
+    is a tensor, number, string, list or dict, so load_checkpoint can open it with weights_only=True."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = path + ".tmp"
+    torch.save({"format": CKPT_FORMAT, **ckpt}, tmp)
+    os.replace(tmp, path)
+
+
+def write_policy(ckpt_path, path, **more):
+    """The trained policy of ckpt_path as a file to ship: its evaluation weights (the policy's EMA, the head's
+    latest, for --visualize) and configs, no optimiser state or raw weights, so far smaller. evaluate.py
+    reads it like a checkpoint. more: entries to add (the base's command). Written atomically; returns its SHA-256."""
+    ckpt = load_checkpoint(ckpt_path)
+    save_checkpoint(path, **{k: ckpt[k] for k in ("model_config", "train_config", "loss_weights", "run", "step",
+                                                  "ema")}, **more)
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()

@@ -2086,9 +2086,9 @@ def test_make_base_writes_its_own_folder_and_the_sha_it_prints_is_accepted(tmp_p
 def _write(kind, path, version, ckpt):
     """Write file `kind` at path with the given version through the writer the product uses for it."""
     if kind == "checkpoint":
-        train.save_checkpoint(path, step=version)
+        model.save_checkpoint(path, step=version)
     elif kind == "policy":
-        train.write_policy(ckpt, path, note=version)
+        model.write_policy(ckpt, path, note=version)
     elif kind in ("report", "world.json"):
         evaluate.write_json(path, {"version": version})
     elif kind == "figure":

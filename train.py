@@ -14,12 +14,8 @@ subsampled), checkpoints atomically to runs/<variant>/ckpt.pt (--resume continue
 run is refused unless --overwrite, preflight), then evaluates the deployed policy briefly and writes the
 decoded-world figure (evaluate.after_training).
 
-Every field of TrainConfig, model.ModelConfig and losses.LossWeights (as --lambda-<term>) is a flag:
-
-    python train.py --variant pi05 --out runs/pi05
-    python train.py --lambda-rgb 0                # the no-rgb ablation
-    python train.py --tiny                        # seconds: the smoke preset the tests use
-    python train.py --bench                       # parameters and ms per training step of every variant
+Every field of TrainConfig, model.ModelConfig and losses.LossWeights (as --lambda-<term>) is a flag (--help); the
+README lists the commands (--tiny, --bench, --resume, --make-base, torchrun).
 """
 import argparse
 import hashlib
@@ -103,9 +99,8 @@ class TrainConfig:
             evaluate.check_device(self.device)
 
 
-# Stage 1, `--make-base`: the pi05 architecture from random weights, with the grounding read-out (a stand-in for
-# the referring and detection tasks of PaliGemma's pretraining; not in the paper), on pretraining demos of the
-# same scene whose seeds (500,000+) no fine-tuning demo or evaluation episode uses.
+# Stage 1, `--make-base`: the pi05 architecture from random weights with the grounding read-out (PaliGemma's
+# referring pretraining's stand-in), on demos whose seeds (500,000+) no fine-tuning demo or evaluation uses.
 BASE = {"variant": "pi05", "from_scratch": True, "target_readout": True, "episodes": 800, "data_seed": 500_000,
         "steps": 12000, "lr": 1e-3, "warmup": 200, "eval_episodes": 0, "out": "runs/base"}
 NEW_PARTS = ("world.", "head.")  # names of the parts a pi05 base lacks: the world tokens and the head
@@ -122,7 +117,6 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
     shard = np.arange(demos.n) if shard is None else shard
     idx = shard[rng.integers(0, len(shard), batch_size or cfg.batch_size)]
     keep = cfg.render_batch if core.cfg.has_head else 0
-    # the first render_batch samples keep their geometry in every arm, so the arms' batches stay paired
     batch = to_device(demos.policy_batch(idx, rng, cfg.augment, cfg.render_batch), device)
     targets, world_index = {}, None
     if core.cfg.has_head:
@@ -179,7 +173,7 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
     if prior is not None:
         streams, step = restore(prior, policy, opt, cfg, rank, n_ranks, device, streams), prior["step"]
         start = f"{ckpt_path} at step {step}"
-    net = wrap_ddp(policy) if n_ranks > 1 else policy                     # what train_step calls
+    net = torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True) if n_ranks > 1 else policy
     ema.load_state_dict(prior["ema"] if prior is not None else policy.state_dict())  # after DDP's broadcast
     ema.to(device).eval().requires_grad_(False)
     log = print if rank == 0 else silent                                 # only rank 0 logs
@@ -199,7 +193,7 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
         update_ema(ema, policy, cfg.ema)
         step += 1
         if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps):
-            save_checkpoint(ckpt_path, **checkpoint(cfg, mcfg, weights, policy, ema, opt, step, streams, device))
+            model.save_checkpoint(ckpt_path, **checkpoint(cfg, mcfg, weights, policy, ema, opt, step, streams, device))
             saved = step
         if time.time() - t_log >= cfg.log_every or step == cfg.steps:
             eta = (time.time() - t_start) / (step - start_step) * (cfg.steps - step)
@@ -246,9 +240,8 @@ class Demos:
             raise RuntimeError("no expert demos were collected: the expert failed every episode")
         self.arrays = {k: np.concatenate([e[k] for e in eps]) for k in eps[0] if k != "instruction"}
         self.instructions = sum(([e["instruction"]] * len(e["state"]) for e in eps), [])
-        self.last = np.concatenate([np.full(len(e["state"]), len(e["state"]) - 1) for e in eps])  # per step
-        starts = np.cumsum([0] + [len(e["state"]) for e in eps])[:-1]
-        self.last += np.repeat(starts, [len(e["state"]) for e in eps])  # global index of the episode's last step
+        lengths = [len(e["state"]) for e in eps]
+        self.last = np.repeat(np.cumsum(lengths) - 1, lengths)          # per step: its episode's last step
         self.chunk, self.horizons, self.field = chunk, np.array(horizons), field_size
         self.n = len(self.last)
 
@@ -406,18 +399,11 @@ def restore(prior, policy, opt, cfg, rank, n_ranks, device, streams):
     return streams
 
 
-def save_checkpoint(path, **ckpt):
-    """Write to a temp file, then rename: an interrupted run keeps the last complete checkpoint. Everything in it
-    is a tensor, number, string, list or dict, so model.load_checkpoint can open it with weights_only=True."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = path + ".tmp"
-    torch.save({"format": model.CKPT_FORMAT, **ckpt}, tmp)
-    os.replace(tmp, path)
-
-
 def distributed(cfg):
     """Under torchrun (RANK, WORLD_SIZE, LOCAL_RANK in the environment) join the process group, as nanoGPT does:
-    gloo on CPU, nccl on CUDA, one GPU per local rank. Returns (rank, number of ranks, device)."""
+    gloo on CPU, nccl on CUDA, one GPU per local rank. Returns (rank, number of ranks, device). train wraps the
+    policy in DDP, which broadcasts rank 0's weights, then averages gradients every step; unused parameters are
+    allowed (a step whose horizons all fall past the episode's end leaves part of the head without a gradient)."""
     device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     n_ranks = int(os.environ.get("WORLD_SIZE", "1"))
     if cfg.batch_size % n_ranks or cfg.render_batch > cfg.batch_size // n_ranks:
@@ -439,13 +425,6 @@ def distributed(cfg):
 
 def silent(*args, **kwargs):
     """print's stand-in on the ranks that do not log."""
-
-
-def wrap_ddp(policy):
-    """DDP broadcasts rank 0's weights, then averages gradients every step. Unused parameters are allowed: a step
-    whose sampled horizons all fall past the episode's end leaves part of the head without a gradient. A rank
-    that stops (a non-finite loss) makes torchrun stop the others."""
-    return torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
 
 
 def collect_demos(cfg, rank=0, n_ranks=1, episodes=None):
@@ -502,7 +481,7 @@ REMAKE_BASE = "python train.py --make-base"
 
 
 def load_base(path, sha256):
-    """The base (a policy file of the --make-base run, write_policy) as a dict, or a ValueError naming the
+    """The base (a policy file of the --make-base run, model.write_policy) as a dict, or a ValueError naming the
     problem. The file must hash to sha256, the SHA-256 recorded for it, so a changed or truncated base is refused
     before it is read; it is opened with weights_only=True and holds only tensors and plain data."""
     if not os.path.exists(path):
@@ -558,17 +537,6 @@ def load_base_weights(policy, base):
     return fresh
 
 
-def write_policy(ckpt_path, path, **more):
-    """The trained policy of ckpt_path as a file to ship: its evaluation weights (the policy's EMA, the head's
-    latest, for --visualize) and configs, no optimiser state or raw weights, so far smaller. evaluate.py
-    reads it like a checkpoint. more: entries to add (the base's command). Written atomically; returns its SHA-256."""
-    ckpt = model.load_checkpoint(ckpt_path)
-    save_checkpoint(path, **{k: ckpt[k] for k in ("model_config", "train_config", "loss_weights", "run", "step",
-                                                  "ema")}, **more)
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
-
-
 # Settings outside the recipe (run_label leaves them out), and those that only a head or the world tokens read
 NOT_RECIPE = ("variant", "out", "device", "seed", "data_dir", "eval_episodes", "ckpt_every", "log_every", "base",
               "base_sha256")
@@ -622,7 +590,6 @@ def bench(cfg, weights, model_fields, variants, steps=20):
               f"| {np.median(times[label]) / base:.2f} |")
 
 
-# --tiny, the smoke preset that runs in seconds (the tests use it)
 TINY = {"from_scratch": True, "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2,
         "render_horizons": 2, "eval_episodes": 1, "ckpt_every": 2, "log_every": 0.0, "out": "runs/tiny",  # TrainConfig
         "d_model": 32, "d_expert": 16, "n_layers": 1, "n_heads": 2, "head_dim": 16}  # model.ModelConfig
@@ -691,10 +658,10 @@ def main(argv=None):
     ckpt_path, _ = train(cfg, weights, model_fields, resume=args["resume"], base=base)
     if int(os.environ.get("RANK", "0")) != 0:
         return
-    write_policy(ckpt_path, os.path.join(os.path.dirname(ckpt_path), "policy.pt"))  # evaluation weights, to ship
+    model.write_policy(ckpt_path, os.path.join(os.path.dirname(ckpt_path), "policy.pt"))  # evaluation weights, to ship
     if base_out:
         command = "python train.py " + shlex.join(sys.argv[1:] if argv is None else argv)
-        sha = write_policy(ckpt_path, base_out, command=command)
+        sha = model.write_policy(ckpt_path, base_out, command=command)
         print(f"base: {base_out} ({os.path.getsize(base_out) / 2**20:.1f} MB), SHA-256 {sha}; fine-tune from it with "
               f"--base {base_out} --base-sha256 {sha}, or copy it to {BASE_PATH} and record it as train.BASE_SHA256 "
               "to ship it")
@@ -724,8 +691,7 @@ def preflight(cfg, model_fields, out, base_out, resume, overwrite):
 def describe(path):
     """A checkpoint's run label and step, for a message."""
     try:
-        ckpt = model.load_checkpoint(path)
-        return f"{ckpt['run']}, step {ckpt['step']} of {ckpt['train_config']['steps']}"
+        return "{run}, step {step}".format(**model.load_checkpoint(path))
     except (OSError, ValueError, KeyError):
         return "not a checkpoint this code reads"
 
