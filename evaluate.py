@@ -489,7 +489,8 @@ def world_figure(policy, out_dir, seed=VAL_SEED, t=20):
 
 
 def seen_from(obs):
-    """An observation's cameras, with its images for their size, as losses.render takes them."""
+    """Views' cameras, with their images for the size, as losses.render takes them: obs "rgb" (V,H,W,3) uint8, "K",
+    "viewmat"; V may be any number of images."""
     return {"rgb": torch.from_numpy(obs["rgb"]).permute(0, 3, 1, 2).float() / 255, "K": torch.from_numpy(obs["K"]),
             "viewmat": torch.from_numpy(obs["viewmat"])}
 
@@ -535,8 +536,8 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, shift="standard", 
     (fixed camera, or seen under `shift` at `strength`; cached in data_dir, default data/world_val[_<shift><s>]).
     Each render at full size, both views, against the simulator's image: PSNR (dB) and depth L1 (cm) on object
     pixels (any body but the world's: gripper, cube, plates) and on table pixels (the world body: table and
-    floor); for residual futures the end-point error (cm) of m * delta_mu
-    against the exact 3D flow on moving Gaussians, next to predicting no motion. Returns rows of a table."""
+    floor); for residual futures the end-point error (cm) of m * delta_mu against the exact 3D flow on moving
+    Gaussians, next to predicting no motion. Returns rows of a table."""
     cfg = policy.cfg
     if policy.head is None:
         raise ValueError(f"variant {cfg.variant!r} has no World Representation Head to measure")
@@ -565,9 +566,7 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, shift="standard", 
         for name, gauss, at in renders:
             if len(at) == 0:
                 continue
-            tgt = {"rgb": torch.from_numpy(ep["rgb"][at]).flatten(0, 1).permute(0, 3, 1, 2).float() / 255,
-                   "K": torch.from_numpy(ep["K"][at]).flatten(0, 1),
-                   "viewmat": torch.from_numpy(ep["viewmat"][at]).flatten(0, 1)}
+            tgt = seen_from({k: ep[k][at].reshape(-1, *ep[k].shape[2:]) for k in ("rgb", "K", "viewmat")})
             with torch.no_grad():
                 rgb, depth, _ = losses.render(losses.per_view(gauss, cfg.n_views), tgt)
             seg = torch.from_numpy(ep["seg"][at]).flatten(0, 1)[:, None]  # (n*V, 1, H, W)
