@@ -2,16 +2,14 @@
 
 A floating parallel-jaw gripper, two graspable objects (a red cube, a blue cylinder) and two plates (pink, green);
 the instruction names the task, one of TASKS: "put the {object} on the {plate}". PickPlaceEnv is a gymnasium-style
-env (reset/step) with RGB-D from two cameras, a scripted expert and the seven LIBERO-Plus style shifts, each at
-a strength in (0, 5] (the levels 1-5 are its integers); collect() runs the expert and caches demos with exact
-supervision (depth, valid mask, per-pixel body segmentation, every body's pose), from which scene_flow() computes
-exact 3D flow.
+env (reset/step) with RGB-D from two cameras, a scripted expert and the seven LIBERO-Plus style shifts at a
+strength in (0, 5]; collect() runs the expert and caches demos with exact supervision (depth, valid mask, per-pixel
+body segmentation, every body's pose), from which scene_flow() computes exact 3D flow.
 
 Conventions (../shared/DESIGN.md): metres, seconds, radians; control at 10 Hz; cameras in the OpenCV convention
 (x right, y down, z forward), K in pixels with pixel centres at (j+0.5, i+0.5), viewmat world-to-camera; depth is
 camera-frame z in metres and a pixel with no surface is invalid; quaternions wxyz.
 """
-import math
 import os
 import sys
 import time
@@ -53,15 +51,13 @@ AGENTVIEW = dict(azimuth=-90.0, elevation=50.0, distance=0.62, lookat=(0.0, 0.0,
 # but a fixed camera makes the World State Tokens' ray embedding a constant that any camera shift takes out of
 # distribution. collect(camera_jitter=False) gives LIBERO's fixed camera.
 CAMERA_JITTER = dict(azimuth=3.0, elevation=2.0, distance=0.03)
-# Nominal strength of each shift at strength 1 (scaled by the strength s: level L is s = L); a draw is U(0.8, 1.2) x
-# nominal with a random sign.
+# Nominal magnitude of each shift at strength 1, drawn as PickPlaceEnv's docstring says (_draw).
 CAMERA_SHIFT = dict(azimuth=15.0, elevation=4.0, farther=0.15, nearer=0.05, pan=0.03, fovy=3.0)  # deg deg x x m deg
 LIGHT_SHIFT = dict(azimuth=15.0, elevation=5.0, diffuse=0.18, ambient=0.22, tint=0.12, fill=0.25)  # deg deg x x x
 NOISE_SHIFT = dict(blur=1.0, motion=2.0, zoom=0.06, fog=0.18, pixel=12.0)  # sigma px, half-length px, zoom, share, std
 LAYOUT_SHIFT = 0.012  # m beyond the training region per unit of strength
 ROBOT_SHIFT = 0.03  # m: the gripper starts 0.03 (1 + s) m from home, in a random direction
 MAX_STRENGTH = 5  # the strongest shift calibrated (level 5)
-DISCRETE = ("language", "background", "layout")  # the shifts with discrete parts (PickPlaceEnv's docstring)
 
 TRAIN_TEMPLATE = "put the {obj} on the {plate}"
 LANGUAGE_TEMPLATES = {  # level: templates (one drawn per episode); level 5 also renames the object and plate
@@ -177,7 +173,6 @@ class RGBDRenderer:
         self.option, self.camera = mujoco.MjvOption(), mujoco.MjvCamera()
         self.camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self.context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.context)
         self.rect = mujoco.MjrRect(0, 0, size, size)
         self.near, self.far = (model.vis.map.znear * model.stat.extent, model.vis.map.zfar * model.stat.extent)
 
@@ -209,9 +204,8 @@ class RGBDRenderer:
 
     def render(self, data, cam_id, segmentation=False):
         """(rgb (H,W,3) uint8, depth (H,W) float32 metres[, geom id (H,W) int64, -1 where nothing was hit])."""
-        rgb, z = self._pass(data, cam_id, False)
-        n, f = self.near, self.far
-        depth = (n / (1 - z.astype(np.float64) * (1 - n / f))).astype(np.float32)  # z-buffer: 0 near, 1 far
+        rgb, z = self._pass(data, cam_id, False)                         # z-buffer: 0 near, 1 far
+        depth = (self.near / (1 - z.astype(np.float64) * (1 - self.near / self.far))).astype(np.float32)
         if not segmentation:
             return rgb, depth
         colour, _ = self._pass(data, cam_id, True)
@@ -274,21 +268,16 @@ class PickPlaceEnv:
             raise ValueError(f"tasks must be an integer in 1..{len(TASKS)} (the scene's TASKS), got {tasks!r}")
         self.size, self.camera_jitter, self.tasks = int(image_size), camera_jitter, TASKS[:tasks]
         self._configure(shift, strength)
-        self.model = mujoco.MjModel.from_xml_string(_scene_xml())
-        self.data = mujoco.MjData(self.model)
-        self.renderer = RGBDRenderer(self.model, self.size)
-        self.n_substeps = round(1.0 / CONTROL_HZ / PHYSICS_DT)
-        m = self.model
+        self.model = m = mujoco.MjModel.from_xml_string(_scene_xml())
+        self.data = mujoco.MjData(m)
+        self.renderer = RGBDRenderer(m, self.size)
         self.cam_ids = [m.camera(v).id for v in VIEWS]
-        self.body = {n: m.body(n).id for n in [*OBJECTS, *PLATES, "finger_l", "finger_r"]}
+        self.body = {n: m.body(n).id for n in [*OBJECTS, *PLATES]}
+        self.fingers = {m.body("finger_l").id, m.body("finger_r").id}
         self.confounders = [m.body(f"confounder{i}").id for i in range(len(CONFOUNDERS))]
-        self.finger_geoms = {int(g) for g in np.flatnonzero(np.isin(m.geom_bodyid,
-                                                                    [self.body["finger_l"], self.body["finger_r"]]))}
-        self.geom = {n: m.geom(n).id for n in ("table", "floor")}
-        self.mat = {n: m.material(n).id for n in ["plain", *(f"checker{k}" for k in CHECKERS)]}
-        self.defaults = {k: getattr(m, k).copy() for k in ("light_dir", "light_diffuse", "light_ambient", "geom_rgba")}
-        self.rng = self.shift_rng = np.random.default_rng(0)
-        self.steps, self.corruption = 0, None
+        self.defaults = {k: getattr(m, k).copy() for k in ("light_dir", "light_diffuse", "light_ambient", "geom_rgba",
+                                                           "geom_matid")}
+        self.corruption = None
 
     def _configure(self, shift, strength):
         if shift not in SHIFTS:
@@ -299,7 +288,6 @@ class PickPlaceEnv:
                              f"got {strength!r}")
         self.shift, self.strength = shift, strength
 
-    # ---------------------------------------------------------------- reset: sample a layout and a shift
     def reset(self, seed=None, options=None):
         """options: {"shift": ..., "strength": ...} to change them for this and later episodes, {"task": i} to take
         TASKS[i] for this episode instead of the seed's draw; seed None: a random one."""
@@ -320,8 +308,7 @@ class PickPlaceEnv:
                 break
         else:
             raise RuntimeError(f"no {self.shift} strength {self.strength} layout of seed {seed} keeps the task in view")
-        for _ in range(10):                                              # let objects settle on the table
-            mujoco.mj_step(self.model, self.data)
+        mujoco.mj_step(self.model, self.data, nstep=10)                  # let objects settle on the table
         self.steps, self.phase, self.phase_steps, self.lifted = 0, "reach", 0, False
         info = {"success": False, "instruction": self.instruction, "task": self.task, "shift": self.shift,
                 "strength": self.strength}
@@ -329,19 +316,21 @@ class PickPlaceEnv:
 
     def _sample(self, jitter_rng):
         m, d, rng, srng, strength = self.model, self.data, self.rng, self.shift_rng, self.strength
-        level = math.floor(strength)                                     # of the discrete parts (class docstring)
-        if self.shift in DISCRETE and level != strength:
+        level = int(np.floor(strength))                                  # of the discrete parts (class docstring)
+        if self.shift in ("language", "background", "layout") and level != strength:  # those with discrete parts
             level += int(srng.random() < strength - level)
         mujoco.mj_resetData(m, d)
         for k, v in self.defaults.items():
             getattr(m, k)[:] = v
-        m.geom_matid[self.geom["table"]] = self.mat["plain"]
         self._agentview(jitter_rng, srng, strength)
         if self.shift == "light":
             self._light(srng, strength)
         if self.shift == "background":
             self._background(srng, strength, level)
-        self.corruption = self._corruption(srng, strength) if self.shift == "noise" else None
+        self.corruption = None
+        if self.shift == "noise":                                        # (kind, strength, motion blur's angle)
+            kind = str(srng.choice(list(NOISE_SHIFT)))
+            self.corruption = kind, NOISE_SHIFT[kind] * strength * srng.uniform(0.8, 1.2), srng.uniform(0, np.pi)
         self._place_layout(level)
         home = GRIPPER_HOME + rng.uniform(-GRIPPER_JITTER, GRIPPER_JITTER, 3)
         if self.shift == "robot":
@@ -351,16 +340,15 @@ class PickPlaceEnv:
         d.qpos[3:5] = OPEN_Q
         d.ctrl[:3], d.ctrl[3:5] = d.qpos[:3], OPEN_Q
         mujoco.mj_forward(m, d)
-        template, names = TRAIN_TEMPLATE, {}
+        template, names = TRAIN_TEMPLATE, self.task
         if self.shift == "language" and level > 0:
             template = srng.choice(LANGUAGE_TEMPLATES[level])
-            names = {n: srng.choice(DESCRIPTIONS[n]) for n in self.task} if level == 5 else {}
-        obj, plate = self.task
-        self.instruction = template.format(obj=names.get(obj, obj), plate=names.get(plate, plate))
+            names = [srng.choice(DESCRIPTIONS[n]) for n in self.task] if level == 5 else names
+        self.instruction = template.format(obj=names[0], plate=names[1])
 
     def _agentview(self, jitter_rng, srng, strength):
         """Pose and fov of the agentview: nominal, jittered in training, moved by the camera shift."""
-        m, cam = self.model, dict(AGENTVIEW)
+        m, cam, c = self.model, dict(AGENTVIEW), self.cam_ids[0]
         if self.camera_jitter:                                           # training only, see CAMERA_JITTER
             j = {k: jitter_rng.uniform(-v, v) for k, v in CAMERA_JITTER.items()}
             cam.update(azimuth=cam["azimuth"] + j["azimuth"], elevation=cam["elevation"] + j["elevation"],
@@ -374,9 +362,8 @@ class PickPlaceEnv:
             r = abs(_draw(srng, s["pan"] * strength))
             cam["lookat"] = (r * np.cos(pan), r * np.sin(pan), 0.0)
             cam["fovy"] += _draw(srng, s["fovy"] * strength)
-        m.cam_pos[self.cam_ids[0]], m.cam_quat[self.cam_ids[0]] = look_at(
-            cam["azimuth"], cam["elevation"], cam["distance"], cam["lookat"])
-        m.cam_fovy[self.cam_ids[0]] = cam["fovy"]
+        m.cam_pos[c], m.cam_quat[c] = look_at(**{k: v for k, v in cam.items() if k != "fovy"})
+        m.cam_fovy[c] = cam["fovy"]
 
     def _light(self, srng, strength):
         m, s = self.model, LIGHT_SHIFT
@@ -392,7 +379,7 @@ class PickPlaceEnv:
             m.light_diffuse[1] = s["fill"] * (strength - 3) * srng.uniform(0.5, 1.0, 3)
 
     def _background(self, srng, strength, level):
-        m, table, floor = self.model, self.geom["table"], self.geom["floor"]
+        m, table, floor = self.model, self.model.geom("table").id, self.model.geom("floor").id
         if level <= 2:                                                   # the table (level 1), the floor too, tinted
             tint = 0.2 * strength
             for g in (table, floor)[:level]:
@@ -407,11 +394,7 @@ class PickPlaceEnv:
                     break
             m.geom_rgba[g, :3] = c
         if level in CHECKERS:
-            m.geom_matid[table] = self.mat[f"checker{level}"]
-
-    def _corruption(self, srng, strength):
-        kind = str(srng.choice(list(NOISE_SHIFT)))
-        return kind, NOISE_SHIFT[kind] * strength * srng.uniform(0.8, 1.2), srng.uniform(0, np.pi)
+            m.geom_matid[table] = m.material(f"checker{level}").id
 
     def _place_layout(self, level):
         """Objects and plates at random non-overlapping spots of their training regions; under the layout shift
@@ -436,18 +419,15 @@ class PickPlaceEnv:
 
             def band(edge, out):                                         # 1 cm wide, d beyond edge (out: +-1)
                 return (edge + out * d, edge + out * (d + 0.01))[::out]
-            regions[self.task[0]] = {"left": (band(ox[0], -1), oy), "right": (band(ox[1], 1), oy),
-                                "front": (ox, band(oy[0], -1)), "gap": (ox, band(oy[1], 1))}[srng.choice(
-                                    ["left", "right", "front", "gap"])]
+            sides = [(band(ox[0], -1), oy), (band(ox[1], 1), oy), (ox, band(oy[0], -1)), (ox, band(oy[1], 1))]
+            regions[self.task[0]] = sides[srng.choice(4)]                # left, right, front, the gap to the plates
             if srng.random() < 0.5:                                      # the plate too, sideways
                 regions[self.task[1]] = (band(px[1], 1) if srng.random() < 0.5 else band(px[0], -1), py)
 
-        def displaced_first(names, region):
-            """The displaced first, into their narrow band; the others in a fixed order, whatever the task."""
-            return sorted(names, key=lambda n: regions[n] is region)
-        for name in displaced_first(PLATES, PLATE_REGION):
+        # The displaced first, into their narrow band; the others in a fixed order, whatever the task.
+        for name in sorted(PLATES, key=lambda n: regions[n] is PLATE_REGION):
             self.model.body_pos[self.body[name]] = [*sample(regions[name], PLATE_RADIUS + 0.005), 0.0]
-        for name in displaced_first(OBJECTS, OBJ_REGION):
+        for name in sorted(OBJECTS, key=lambda n: regions[n] is OBJ_REGION):
             self._set_free(self.body[name], sample(regions[name], 0.04), rng.uniform(-np.pi, np.pi))
         for i, b in enumerate(self.confounders):                         # lures draw from the shift's stream,
             if i < lures:                                                # so the layout stays the seed's
@@ -469,21 +449,17 @@ class PickPlaceEnv:
         uv = cam[:, :2] / cam[:, 2:] * K[0, [0, 1], [0, 1]] + K[0, :2, 2]
         return bool((cam[:, 2] > 0).all() and (uv >= margin).all() and (uv <= self.size - margin).all())
 
-    # ---------------------------------------------------------------- step
     def step(self, action, observe=True):
         """One control step. observe=False skips rendering (obs None): an env step's cost is mostly the render,
         and a policy that executes several actions of a chunk reads only the last observation."""
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (4,):
-            raise ValueError(f"action must have shape (4,) = (dx, dy, dz, grip), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be finite, got {action}")
+        if action.shape != (4,) or not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be 4 finite numbers (dx, dy, dz, grip), got shape {action.shape}: {action}")
         d = self.data
         target = d.qpos[:3] + np.clip(action[:3], -MAX_DELTA, MAX_DELTA)
         d.ctrl[:3] = np.clip(target, self.model.jnt_range[:3, 0], self.model.jnt_range[:3, 1])
         d.ctrl[3:5] = OPEN_Q * (1 - np.clip(action[3], -1, 1)) / 2
-        for _ in range(self.n_substeps):
-            mujoco.mj_step(self.model, d)
+        mujoco.mj_step(self.model, d, nstep=round(1.0 / CONTROL_HZ / PHYSICS_DT))
         self.steps += 1
         self.lifted |= bool(d.xpos[self.body[self.task[0]], 2] - OBJ_HALF > 0.02)
         success = self.success()
@@ -495,12 +471,9 @@ class PickPlaceEnv:
         return np.array([*self.data.qpos[:3], self.data.qpos[3] + self.data.qpos[4]], dtype=np.float32)
 
     def _touching_fingers(self, body_id):
-        d, m = self.data, self.model
-        for c in d.contact[:d.ncon]:
-            pair = {int(c.geom1), int(c.geom2)}
-            if pair & self.finger_geoms and any(m.geom_bodyid[g] == body_id for g in pair):
-                return True
-        return False
+        bodies = ({int(self.model.geom_bodyid[c.geom1]), int(self.model.geom_bodyid[c.geom2])}
+                  for c in self.data.contact[:self.data.ncon])
+        return any(body_id in pair and pair & self.fingers for pair in bodies)
 
     def _rests_on(self, body_id, plate, tol=0.04):
         d = self.data
@@ -525,7 +498,6 @@ class PickPlaceEnv:
             return "wrong_object"
         return "dropped" if self.lifted and not self._touching_fingers(obj) else "timeout"
 
-    # ---------------------------------------------------------------- rendering
     def cameras(self):
         """K (V,3,3) and viewmat (V,4,4) of both views at the current step."""
         mats = [camera_matrices(self.data.cam_xpos[c], self.data.cam_xmat[c], self.model.cam_fovy[c],
@@ -535,15 +507,12 @@ class PickPlaceEnv:
     def render(self, segmentation=False):
         """RGB (V,H,W,3) uint8, depth (V,H,W) float32, valid (V,H,W) bool and optionally body ids (V,H,W) int16."""
         views = [self.renderer.render(self.data, cam, segmentation) for cam in self.cam_ids]
-        rgb, depth = np.stack([v[0] for v in views]), np.stack([v[1] for v in views])
+        rgb, depth, *geom = (np.stack(v) for v in zip(*views))          # geom: [] or [(V, H, W) ids, -1 none]
         valid = depth < 0.99 * self.renderer.far                         # nothing hit: the far clipping plane
         if self.corruption is not None:
             rgb[0] = corrupt(rgb[0], depth[0], *self.corruption, self.shift_rng)
-        if not segmentation:
-            return rgb, depth, valid
-        geom = np.stack([v[2] for v in views])                           # (V, H, W) geom id, -1 where none
-        body = np.where(geom >= 0, self.model.geom_bodyid[np.maximum(geom, 0)], -1).astype(np.int16)
-        return rgb, depth, valid, body
+        body = [np.where(g >= 0, self.model.geom_bodyid[np.maximum(g, 0)], -1).astype(np.int16) for g in geom]
+        return rgb, depth, valid, *body
 
     def _obs(self, segmentation=False):
         rendered = self.render(segmentation)
@@ -556,51 +525,37 @@ class PickPlaceEnv:
             obs["target"] = self.data.xpos[[self.body[n] for n in self.task]].astype(np.float32)  # (2, 3)
         return obs
 
-    # ---------------------------------------------------------------- scripted expert (privileged state)
     def expert_action(self):
-        """Next expert action: reach above the object, descend, close, lift, carry, lower, release, retreat."""
+        """Next expert action, from privileged state: reach above the object, descend, close, lift, carry, lower,
+        release, retreat. A phase is (goal, grip, done(goal)); once done it hands over to the next within the step;
+        close, lift and release count steps from 0; release (grip None) keeps the grip of the step that reaches it."""
         d = self.data
         tcp, gap = d.qpos[:3].copy(), d.qpos[3] + d.qpos[4]
-        obj = d.xpos[self.body[self.task[0]]].copy()
-        plate = d.xpos[self.body[self.task[1]]].copy()
-        grip, self.phase_steps = -1.0, self.phase_steps + 1
+        obj, plate = (d.xpos[self.body[n]].copy() for n in self.task)
+        self.phase_steps += 1
 
         def near(goal, tol=0.006):
             return np.linalg.norm(goal - tcp) < tol
+        phases = {"reach": (obj + [0, 0, 0.08], -1.0, lambda g: near(g, 0.01)),
+                  "descend": (obj - [0, 0, 0.002], -1.0, near),
+                  "close": (obj - [0, 0, 0.002], 1.0, lambda g: self.phase_steps >= 4),
+                  "lift": (np.array([*tcp[:2], 0.12]), 1.0, lambda g: tcp[2] > 0.1),
+                  "carry": (np.array([*plate[:2], 0.12]), 1.0, lambda g: near(g, 0.01)),
+                  "lower": (plate + [0, 0, 2 * PLATE_HALF_H + OBJ_HALF + 0.006], 1.0, near),
+                  "release": (tcp, None, lambda g: self.phase_steps >= 3),
+                  "retreat": (np.array([*tcp[:2], 0.15]), -1.0, lambda g: False)}
         grasped = gap < 2 * OBJ_HALF + 0.004 and np.linalg.norm(obj - tcp) < 0.03
         if self.phase in ("lift", "carry", "lower") and not grasped and self.phase_steps > 3:
             self.phase = "reach"                                         # dropped it: start over
-        if self.phase == "reach":
-            goal = obj + [0, 0, 0.08]
-            if near(goal, 0.01):
-                self.phase = "descend"
-        if self.phase == "descend":
-            goal = obj - [0, 0, 0.002]
-            if near(goal):
-                self.phase, self.phase_steps = "close", 0
-        if self.phase == "close":
-            goal, grip = obj - [0, 0, 0.002], 1.0
-            if self.phase_steps >= 4:
-                self.phase, self.phase_steps = "lift", 0
-        if self.phase == "lift":
-            goal, grip = np.array([*tcp[:2], 0.12]), 1.0
-            if tcp[2] > 0.1:
-                self.phase = "carry"
-        if self.phase == "carry":
-            goal, grip = np.array([*plate[:2], 0.12]), 1.0
-            if near(goal, 0.01):
-                self.phase = "lower"
-        if self.phase == "lower":
-            goal, grip = plate + [0, 0, 2 * PLATE_HALF_H + OBJ_HALF + 0.006], 1.0
-            if near(goal):
-                self.phase, self.phase_steps = "release", 0
-        if self.phase == "release":
-            goal = tcp
-            if self.phase_steps >= 3:
-                self.phase = "retreat"
-        if self.phase == "retreat":
-            goal = np.array([*tcp[:2], 0.15])
-        return np.array([*np.clip(goal - tcp, -MAX_DELTA, MAX_DELTA), grip])
+        names, grip = list(phases), -1.0
+        while True:
+            goal, phase_grip, done = phases[self.phase]
+            grip = grip if phase_grip is None else phase_grip
+            if not done(goal):
+                return np.array([*np.clip(goal - tcp, -MAX_DELTA, MAX_DELTA), grip])
+            self.phase = names[names.index(self.phase) + 1]
+            if self.phase in ("close", "lift", "release"):
+                self.phase_steps = 0
 
 
 def corrupt(rgb, depth, kind, strength, angle, rng):
@@ -628,14 +583,12 @@ def corrupt(rgb, depth, kind, strength, angle, rng):
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-# -------------------------------------------------------------------- demos with exact supervision targets
 def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_noise=0.004, camera_jitter=True,
             tasks=1, verbose=True, shift="standard", strength=1):
     """Run the expert (executing its action plus Gaussian noise, storing the clean action, DART style) and cache
     one npz per successful episode (seeds seed, seed+1, ...) under out_dir; returns the episode files. The episode
-    of seed s does TASKS[s % tasks], so 50 * tasks episodes give 50 demos a task, as in LIBERO; camera_jitter: the
-    agentview jitters by CAMERA_JITTER (False: LIBERO's fixed camera); shift, strength: the episodes' shift (the
-    decoded world under a shift, evaluate.world_metrics). Failed expert episodes are skipped, counted.
+    of seed s does TASKS[s % tasks], so 50 * tasks episodes give 50 demos a task, as in LIBERO; camera_jitter: see
+    CAMERA_JITTER; shift, strength: the episodes' shift (evaluate.world_metrics); failed expert episodes are skipped.
 
     Per step t (T steps): rgb (T,V,H,W,3) uint8, depth (T,V,H,W) float32 m, valid (T,V,H,W) bool, seg (T,V,H,W)
     int16 body id (-1 none), K (T,V,3,3), viewmat (T,V,4,4), state (T,4), action (T,4), poses (T,nbody,7)
@@ -649,7 +602,7 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
     fmt += f" {shift}={strength:g}" if shift != "standard" else ""
     for ep in range(n_episodes):
         path = os.path.join(out_dir, f"ep_{seed + ep:06d}.npz")
-        if os.path.exists(path) and _demo_format(path) == fmt:
+        if _demo_format(path) == fmt:                                    # None for a missing or broken file
             files.append(path)
             continue
         obs, _ = env.reset(seed=seed + ep, options={"task": (seed + ep) % tasks})
@@ -659,8 +612,7 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
         while not done:
             action = env.expert_action()
             steps.append({**obs, "action": action.astype(np.float32)})
-            noisy = action + np.r_[noise_rng.normal(0, action_noise, 3), 0.0]
-            _, _, terminated, truncated, info = env.step(noisy)
+            _, _, terminated, truncated, info = env.step(action + np.r_[noise_rng.normal(0, action_noise, 3), 0.0])
             obs = env._obs(segmentation=True)
             done = terminated or truncated
         if not info["success"]:
@@ -689,10 +641,8 @@ def quat_to_mat(q):
 
 
 def unproject(depth, K, viewmat, stride=1):
-    """Pixel centres with camera-z depth -> world points. depth (...,H,W), K (...,3,3), viewmat (...,4,4).
-
-    With stride s, depth is a subsampled image x[..., s//2::s, s//2::s]: entry (i, j) is pixel (i*s + s//2, j*s + s//2).
-    """
+    """Pixel centres with camera-z depth -> world points. depth (...,H,W), K (...,3,3), viewmat (...,4,4); with
+    stride s, depth is an image subsampled by at_gaussians: entry (i, j) is pixel (i*s + s//2, j*s + s//2)."""
     H, W = depth.shape[-2:]
     j, i = np.meshgrid(np.arange(W) * stride + stride // 2 + 0.5, np.arange(H) * stride + stride // 2 + 0.5)
     pix = np.stack([j, i, np.ones_like(j)], -1)                          # (H, W, 3)
@@ -703,18 +653,15 @@ def unproject(depth, K, viewmat, stride=1):
 
 
 def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, static_tol=1e-3, stride=1):
-    """Exact 3D scene flow of every pixel from t to t+h, and a static mask.
-
-    depth/seg/valid (...,H,W), K (...,3,3), viewmat (...,4,4) at time t; poses_t / poses_th (..., nbody, 7) of
-    every body at t and t+h. Each valid pixel is unprojected at t, assigned its body by segmentation, and moved
-    rigidly with that body's pose change. Returns flow (...,H,W,3) metres (zero where invalid) and static
-    (...,H,W) bool: valid pixels whose body moved less than static_tol (metres at the pixel's point). stride: the
-    images are subsampled as in unproject (only the pixels that supervise Gaussians are computed).
-    """
+    """Exact 3D scene flow of every pixel from t to t+h, and a static mask. depth/seg/valid (...,H,W), K (...,3,3),
+    viewmat (...,4,4) at time t; poses_t / poses_th (..., nbody, 7) of every body at t and t+h. Each valid pixel is
+    unprojected at t, assigned its body by segmentation, and moved rigidly with that body's pose change. Returns flow
+    (...,H,W,3) metres (zero where invalid) and static (...,H,W) bool: valid pixels whose body moved less than
+    static_tol (metres at the pixel's point). stride: the images are subsampled as in unproject (only the pixels
+    that supervise Gaussians are computed)."""
     X = unproject(depth, K, viewmat, stride)                             # (..., H, W, 3)
     body = np.maximum(seg, 0).astype(np.int64).reshape(*seg.shape[:-2], -1, 1)  # (..., H*W, 1)
-    p_t = np.take_along_axis(poses_t, body, axis=-2).reshape(*seg.shape, 7)     # (..., H, W, 7) pose per pixel
-    p_th = np.take_along_axis(poses_th, body, axis=-2).reshape(*seg.shape, 7)
+    p_t, p_th = (np.take_along_axis(p, body, axis=-2).reshape(*seg.shape, 7) for p in (poses_t, poses_th))  # per px
     R_t, R_th = quat_to_mat(p_t[..., 3:]), quat_to_mat(p_th[..., 3:])  # (..., H, W, 3, 3)
     local = np.einsum("...ji,...j->...i", R_t, X - p_t[..., :3])       # the point in its body's frame at t
     moved = np.einsum("...ij,...j->...i", R_th, local) + p_th[..., :3]  # the same material point at t+h
@@ -731,16 +678,14 @@ def at_gaussians(x, stride):
 
 
 def gaussian_flow(arrays, t, th, stride):
-    """scene_flow at the pixel of every pixel-aligned Gaussian (at_gaussians), from steps t to th of one demo's
-    arrays (collect). t, th (n,) step indices. Returns flow (n,V,h,w,3) metres, static (n,V,h,w) and supervised
-    (n,V,h,w): valid and on a body."""
+    """scene_flow at every pixel-aligned Gaussian (at_gaussians) from steps t to th, (n,) indices, of one demo's
+    arrays (collect): flow (n,V,h,w,3) metres, static (n,V,h,w) and supervised (n,V,h,w), valid and on a body."""
     depth, seg, valid = (at_gaussians(arrays[k][t], stride) for k in ("depth", "seg", "valid"))
     flow, static = scene_flow(depth, arrays["K"][t], arrays["viewmat"][t], seg, valid, arrays["poses"][t][:, None],
                               arrays["poses"][th][:, None], stride=stride)
     return flow, static, valid & (seg >= 0)
 
 
-# -------------------------------------------------------------------- plumbing: the demo cache
 def _demo_format(path):
     try:
         with np.load(path) as f:
