@@ -557,9 +557,9 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, shift="standard", 
             ok = ts + h < T
             renders.append((f"future t+{h}", {k: world["future"][k][ok, slot] for k in losses.GAUSS}, ts[ok] + h))
             if world["future"]["motion"] is not None:                    # residual futures: flow per Gaussian
-                flow, static, supervised = sim.gaussian_flow(ep, ts[ok], ts[ok] + h, s)
-                moving = torch.from_numpy((supervised & ~static).reshape(len(flow), -1))
-                flow = torch.from_numpy(flow.reshape(len(flow), -1, 3))  # (n, N, 3) in the Gaussians' order
+                flow, static, supervised = losses.gaussian_flow(ep, ts[ok], ts[ok] + h, s)
+                moving = (supervised & ~static).reshape(len(flow), -1)
+                flow = flow.reshape(len(flow), -1, 3)                    # (n, N, 3) in the Gaussians' order
                 motion = world["future"]["motion"][ok, slot]
                 _accumulate(sums, (f"future t+{h}", "flow"), (motion - flow).norm(dim=-1) * 100, moving)
                 _accumulate(sums, (f"future t+{h}", "no motion"), flow.norm(dim=-1) * 100, moving)

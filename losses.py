@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+import model
 import splat
 
 
@@ -55,6 +56,34 @@ def motion_error(motion, flow):
     yet tell apart from static ones then predicts its mean motion, where L1's optimum, the median, is exactly 0
     whenever fewer than half of such Gaussians move (results/README.md, "A future that moves")."""
     return ((motion - flow) / FLOW_UNIT).pow(2).sum(-1)
+
+
+def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, image_size, static_tol=1e-3):
+    """The exact 3D flow from t to t+h of each field cell's pixel, L_flow's target (eq:future_objective), and a
+    static mask. depth, seg (body id, -1 none), valid (B,V,h,w) at the cells' pixels (model.at_gaussians); K
+    (B,V,3,3), viewmat (B,V,4,4) at t; poses_t, poses_th (B,nbody,7) every body's world position and quaternion
+    (wxyz) at t and t+h. Each valid pixel is unprojected at t (model.unproject) and moved rigidly with its body's
+    pose change, in float64. Returns flow (B,V,h,w,3) float32 metres, 0 where invalid or on no body, and static
+    (B,V,h,w) bool: such pixels that moved less than static_tol metres."""
+    X = model.unproject(depth.double(), K.double(), viewmat.double(), image_size)  # (B, V, h, w, 3)
+    b, body = torch.arange(len(seg))[:, None, None, None], seg.long().clamp_min(0)
+    p_t, p_th = poses_t.double()[b, body], poses_th.double()[b, body]   # (B, V, h, w, 7) the pixel's body
+    R_t, R_th = splat.quat_to_rotmat(p_t[..., 3:]), splat.quat_to_rotmat(p_th[..., 3:])  # (B, V, h, w, 3, 3)
+    local = ((X - p_t[..., :3])[..., None, :] @ R_t)[..., 0, :]         # R_t^T (X - p_t): in the body's frame
+    moved = (R_th @ local[..., None])[..., 0] + p_th[..., :3]            # the same material point at t+h
+    ok = valid & (seg >= 0)
+    flow = torch.where(ok[..., None], moved - X, 0.0).float()
+    return flow, ok & (flow.norm(dim=-1) < static_tol)
+
+
+def gaussian_flow(arrays, t, th, s):
+    """scene_flow at every pixel-aligned Gaussian (field stride s) from steps t to th, (n,) indices, of a demo's
+    arrays (sim.collect): flow (n,V,h,w,3) metres, static and supervised (valid and on a body) (n,V,h,w)."""
+    depth, seg, valid = (torch.from_numpy(model.at_gaussians(arrays[k][t], s)) for k in ("depth", "seg", "valid"))
+    K, viewmat, p_t, p_th = (torch.from_numpy(x) for x in (arrays["K"][t], arrays["viewmat"][t], arrays["poses"][t],
+                                                           arrays["poses"][th]))
+    flow, static = scene_flow(depth, K, viewmat, seg, valid, p_t, p_th, arrays["depth"].shape[-1])
+    return flow, static, valid & (seg >= 0)
 
 
 def gaussian_window(size=11, sigma=1.5):

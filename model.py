@@ -162,6 +162,12 @@ def camera_rays(K, viewmat, h, w, image_size):
     return c2w[..., None, :3, 3], (cam / cam[..., 2:]) @ c2w[..., :3, :3].transpose(-1, -2)
 
 
+def at_gaussians(x, s):
+    """x (..., H, W) at the pixel of each field cell's Gaussian (camera_rays): (..., H/s, W/s), entry (r, c) being
+    pixel (r * s + s // 2, c * s + s // 2); numpy arrays or tensors."""
+    return x[..., s // 2::s, s // 2::s]
+
+
 def unproject(depth, K, viewmat, image_size):
     """Field pixel (r, c) of view v at camera-z depth -> world point. depth (B,V,h,w) -> (B,V,h,w,3).
     eq:depth_unprojection"""

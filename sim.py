@@ -4,7 +4,7 @@ A floating parallel-jaw gripper, two graspable objects (a red cube, a blue cylin
 the instruction names the task, one of TASKS: "put the {object} on the {plate}". PickPlaceEnv is a gymnasium-style
 env (reset/step) with RGB-D from two cameras, a scripted expert and the seven LIBERO-Plus style shifts at a
 strength in (0, 5]; collect() runs the expert and caches demos with exact supervision (depth, valid mask, per-pixel
-body segmentation, every body's pose), from which scene_flow() computes exact 3D flow.
+body segmentation, every body's pose), from which losses.scene_flow computes the exact 3D flow.
 
 Conventions (../shared/DESIGN.md): metres, seconds, radians; control at 10 Hz; cameras in the OpenCV convention
 (x right, y down, z forward), K in pixels with pixel centres at (j+0.5, i+0.5), viewmat world-to-camera; depth is
@@ -629,61 +629,6 @@ def collect(n_episodes, seed=0, out_dir="data/demos", image_size=64, action_nois
             print(f"collect: {ep + 1}/{n_episodes} episodes, {failed} expert failures skipped, "
                   f"{rate:.1f} ep/s, eta {(n_episodes - ep - 1) / rate:.0f} s", flush=True)
     return files
-
-
-def quat_to_mat(q):
-    """(..., 4) wxyz -> (..., 3, 3) rotation matrices."""
-    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-                    -1).reshape(*q.shape[:-1], 3, 3)
-
-
-def unproject(depth, K, viewmat, stride=1):
-    """Pixel centres with camera-z depth -> world points. depth (...,H,W), K (...,3,3), viewmat (...,4,4); with
-    stride s, depth is an image subsampled by at_gaussians: entry (i, j) is pixel (i*s + s//2, j*s + s//2)."""
-    H, W = depth.shape[-2:]
-    j, i = np.meshgrid(np.arange(W) * stride + stride // 2 + 0.5, np.arange(H) * stride + stride // 2 + 0.5)
-    pix = np.stack([j, i, np.ones_like(j)], -1)                          # (H, W, 3)
-    rays = pix @ np.swapaxes(np.linalg.inv(K), -1, -2)[..., None, :, :]  # (..., H, W, 3) with z = 1
-    cam = rays * depth[..., None]
-    R, t = viewmat[..., None, :3, :3], viewmat[..., None, :3, 3]
-    return (cam - t[..., None, :]) @ R                                   # R^T (x - t), row-vector form
-
-
-def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, static_tol=1e-3, stride=1):
-    """Exact 3D scene flow of every pixel from t to t+h, and a static mask. depth/seg/valid (...,H,W), K (...,3,3),
-    viewmat (...,4,4) at time t; poses_t / poses_th (..., nbody, 7) of every body at t and t+h. Each valid pixel is
-    unprojected at t, assigned its body by segmentation, and moved rigidly with that body's pose change. Returns flow
-    (...,H,W,3) metres (zero where invalid) and static (...,H,W) bool: valid pixels whose body moved less than
-    static_tol (metres at the pixel's point). stride: the images are subsampled as in unproject (only the pixels
-    that supervise Gaussians are computed)."""
-    X = unproject(depth, K, viewmat, stride)                             # (..., H, W, 3)
-    body = np.maximum(seg, 0).astype(np.int64).reshape(*seg.shape[:-2], -1, 1)  # (..., H*W, 1)
-    p_t, p_th = (np.take_along_axis(p, body, axis=-2).reshape(*seg.shape, 7) for p in (poses_t, poses_th))  # per px
-    R_t, R_th = quat_to_mat(p_t[..., 3:]), quat_to_mat(p_th[..., 3:])  # (..., H, W, 3, 3)
-    local = np.einsum("...ji,...j->...i", R_t, X - p_t[..., :3])       # the point in its body's frame at t
-    moved = np.einsum("...ij,...j->...i", R_th, local) + p_th[..., :3]  # the same material point at t+h
-    ok = valid & (seg >= 0)
-    flow = np.where(ok[..., None], moved - X, 0.0).astype(np.float32)
-    static = ok & (np.linalg.norm(flow, axis=-1) < static_tol)
-    return flow, static
-
-
-def at_gaussians(x, stride):
-    """x (..., H, W) at the pixel of every pixel-aligned Gaussian, (..., H/stride, W/stride): the Gaussian of field
-    cell (i, j) sits at pixel (i*stride + stride//2, j*stride + stride//2), as in model.camera_rays."""
-    return x[..., stride // 2::stride, stride // 2::stride]
-
-
-def gaussian_flow(arrays, t, th, stride):
-    """scene_flow at every pixel-aligned Gaussian (at_gaussians) from steps t to th, (n,) indices, of one demo's
-    arrays (collect): flow (n,V,h,w,3) metres, static (n,V,h,w) and supervised (n,V,h,w), valid and on a body."""
-    depth, seg, valid = (at_gaussians(arrays[k][t], stride) for k in ("depth", "seg", "valid"))
-    flow, static = scene_flow(depth, arrays["K"][t], arrays["viewmat"][t], seg, valid, arrays["poses"][t][:, None],
-                              arrays["poses"][th][:, None], stride=stride)
-    return flow, static, valid & (seg >= 0)
 
 
 def _demo_format(path):

@@ -89,13 +89,22 @@ def test_fast_renderer_matches_mujoco_renderer():
         np.testing.assert_array_equal(geom >= 0, valid[v])
 
 
+def torch64(*arrays):
+    return [torch.from_numpy(np.asarray(x)).double() for x in arrays]
+
+
+def world_points(depth, K, viewmat):
+    """model.unproject of every pixel of numpy images depth (V,H,W), K (V,3,3), viewmat (V,4,4): (V,H,W,3)."""
+    return model.unproject(*(x[None] for x in torch64(depth, K, viewmat)), depth.shape[-1])[0].numpy()
+
+
 def test_camera_conventions_table_plane_and_cross_view_depth():
     env = sim.PickPlaceEnv()
     env.reset(seed=1)
     for _ in range(3):
         env.step(env.expert_action())
     obs = env._obs()
-    X = sim.unproject(obs["depth"], obs["K"], obs["viewmat"])            # (V, H, W, 3)
+    X = world_points(obs["depth"], obs["K"], obs["viewmat"])             # (V, H, W, 3)
     table = env.model.geom("table").id
     geom = env.renderer.render(env.data, env.cam_ids[0], segmentation=True)[2]
     pts = X[0][geom == table]
@@ -121,12 +130,13 @@ def test_scene_flow_targets(demo):
     t = int(np.argmax(speed))                                            # the cube moves most from t to t+h
     on = (ep["seg"][t] == cube) & ep["valid"][t]                         # (V, H, W)
     assert speed[t] > 0.01 and on.sum() > 10 and t + h < T
-    flow, static = sim.scene_flow(ep["depth"][t], ep["K"][t], ep["viewmat"][t], ep["seg"][t], ep["valid"][t],
-                                  ep["poses"][t][None], ep["poses"][t + h][None])
+    flow, static = (x[0].numpy() for x in losses.scene_flow(
+        *(torch.from_numpy(ep[k][t][None]) for k in ("depth", "K", "viewmat", "seg", "valid")),
+        torch.from_numpy(ep["poses"][t][None]), torch.from_numpy(ep["poses"][t + h][None]), 64))
     disp = ep["poses"][t + h, cube, :3] - ep["poses"][t, cube, :3]
     np.testing.assert_allclose(flow[on].mean(0), disp, atol=5e-3)        # rigid, nearly pure translation
-    X = sim.unproject(ep["depth"][t], ep["K"][t], ep["viewmat"][t])[on] + flow[on]
-    R = sim.quat_to_mat(ep["poses"][t + h, cube, 3:])                    # moved points lie on the object
+    X = world_points(ep["depth"][t], ep["K"][t], ep["viewmat"][t])[on] + flow[on]
+    R = splat.quat_to_rotmat(*torch64(ep["poses"][t + h, cube, 3:])).numpy()  # moved points lie on the object
     local = (X - ep["poses"][t + h, cube, :3]) @ R
     assert np.all(np.linalg.norm(local, axis=-1) < 0.02 * np.sqrt(3) + 2e-3)
     world = (ep["seg"][t] == 0) & ep["valid"][t]                         # table and floor never move
@@ -2289,16 +2299,6 @@ def test_compare_pools_seeds_and_pairs_the_difference_by_seed(tmp_path):
         evaluate.compare([paths[0], paths[4]])
 
 
-def test_gaussian_source_pixels_agree_between_model_and_sim(demo):
-    ep, s, f = demo[0], 4, 16
-    depth = ep["depth"][5][:, s // 2::s, s // 2::s]                      # (V, f, f) each Gaussian's pixel
-    K, viewmat = ep["K"][5], ep["viewmat"][5]
-    a = sim.unproject(depth, K, viewmat, stride=s)
-    b = model.unproject(torch.from_numpy(depth)[None].double(), torch.from_numpy(K)[None].double(),
-                        torch.from_numpy(viewmat)[None].double(), 64)[0]
-    assert a.shape == (2, f, f, 3) and np.allclose(a, b.numpy(), atol=1e-5)
-
-
 def test_each_gaussians_decoded_depth_is_compared_with_its_own_pixel(demo_files):
     """world_targets' bar D_t targets: for every view (one is rendered), the depth of the pixel that the camera ray
     of each field cell (model.camera_rays, the ray its Gaussian is unprojected along) passes through."""
@@ -2334,9 +2334,10 @@ class TrueWorldPolicy:
         ep = sim.load_demos(sorted(glob.glob(os.path.join(self.data_dir, "*.npz"))))[self.calls]
         self.calls += 1
         ts = np.arange(0, len(ep["state"]), 4)[rows.numpy()]
-        src = lambda x, t: x[t][:, :, s // 2::s, s // 2::s]  # noqa: E731
+        src = lambda x, t: x[t][:, :, s // 2::s, s // 2::s]  # noqa: E731  (rgb's channels last)
         depth = src(ep["depth"], ts)
-        means = sim.unproject(depth * (1.2 if self.wrong else 1.0), ep["K"][ts], ep["viewmat"][ts], stride=s)
+        means = model.unproject(*torch64(depth * (1.2 if self.wrong else 1.0), ep["K"][ts], ep["viewmat"][ts]),
+                                cfg.image_size).numpy()
         focal = ep["K"][ts][:, :, 0, 0][:, :, None, None]
         sh = np.zeros((*depth.shape, 4, 3), np.float32)
         sh[..., 0, :] = 0.0 if self.wrong else (src(ep["rgb"], ts) / 255.0 - 0.5) / splat.SH_C0
@@ -2347,8 +2348,7 @@ class TrueWorldPolicy:
         future = {k: [] for k in (*losses.GAUSS, "motion")}
         for h in cfg.horizons:
             th = np.minimum(ts + h, len(ep["state"]) - 1)
-            flow, _ = sim.scene_flow(depth, ep["K"][ts], ep["viewmat"][ts], src(ep["seg"], ts),
-                                     src(ep["valid"], ts), ep["poses"][ts][:, None], ep["poses"][th][:, None], stride=s)
+            flow = losses.gaussian_flow(ep, ts, th, s)[0].numpy()
             for k in losses.GAUSS:
                 future[k].append(world[k] + flat(flow) if k == "means" else world[k])
             future["motion"].append(flat(flow))

@@ -285,7 +285,7 @@ class Demos:
         A, s = self.arrays, self.arrays["rgb"].shape[2] // self.field
         views = np.sort(rng.choice(A["rgb"].shape[1], cfg.render_views, replace=False))
         targets = {"cur": self.images(idx, views, cfg.render_size)}
-        targets["cur"].update({f"gauss_{k}": torch.from_numpy(sim.at_gaussians(A[k][idx], s))  # (M, V, f, f)
+        targets["cur"].update({f"gauss_{k}": torch.from_numpy(model.at_gaussians(A[k][idx], s))  # (M, V, f, f)
                                for k in ("depth", "valid")})
         if not future:
             return targets
@@ -293,9 +293,8 @@ class Demos:
         th = idx[:, None] + self.horizons[slot]                          # (R, Hr) global step of t+h
         ok = th <= self.last[idx][:, None]                               # inside the episode
         th = np.where(ok, th, idx[:, None])
-        per_step = sim.gaussian_flow(A, np.repeat(idx, len(slot)), th.ravel(), s)  # (R*Hr, V, f, f, ...)
-        flow, static, supervised = (torch.from_numpy(x.reshape(len(idx), len(slot), -1, *x.shape[4:]))
-                                    for x in per_step)                   # (R, Hr, N, ...) per Gaussian
+        per_step = losses.gaussian_flow(A, np.repeat(idx, len(slot)), th.ravel(), s)  # (R*Hr, V, f, f, ...)
+        flow, static, supervised = (x.reshape(len(idx), len(slot), -1, *x.shape[4:]) for x in per_step)  # (R,Hr,N,..)
         targets["fut"] = {**self.images(th.ravel(), views, cfg.render_size),
                           "slot": torch.from_numpy(slot), "horizon_valid": torch.from_numpy(ok),
                           "flow": flow, "flow_valid": supervised, "static": static}
