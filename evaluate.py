@@ -395,7 +395,9 @@ def world_table(world):
 
 def s50(xs, y):
     """The strength at which success y (at strengths xs, xs[0] = 0 standard) first falls to half of y[0], by
-    linear interpolation; xs[-1] if it never does."""
+    linear interpolation; xs[-1] if it never does; nan without standard success (no half to fall to)."""
+    if y[0] <= 0:
+        return float("nan")
     half = y[0] / 2
     for i in range(1, len(xs)):
         if y[i] <= half:

@@ -2232,6 +2232,7 @@ def test_s50_interpolates_where_success_first_halves():
     assert evaluate.s50(xs, np.array([0.8, 0.6, 0.2, 0.5])) == pytest.approx(1.5)  # 0.4 between 1 and 2
     assert evaluate.s50(xs, np.array([0.8, 0.4, 0.1, 0.0])) == pytest.approx(1.0)  # exactly half at a point
     assert evaluate.s50(xs, np.array([0.8, 0.7, 0.6, 0.5])) == 3.0       # never: the largest strength
+    assert math.isnan(evaluate.s50(xs, np.zeros(4)))                     # no standard success: undefined
 
 
 def test_a_sweep_runs_each_strength_on_the_same_episodes_and_its_curves_pair_by_seed(tiny_run, tmp_path,
