@@ -7,7 +7,8 @@
          (eq:gaussian_attributes), at each Gaussian's pixel.
   L_fut  each Future World G_{t+h} rendered with the cameras of t+h against the observation at t+h (RGB, depth),
          the 3D motion of each Gaussian against the exact flow of its source pixel (L_flow) and, for gated futures,
-         static consistency (L_stat), both squared errors in dm^2 (eq:future_objective).
+         static consistency (L_stat), both squared errors in dm^2 (eq:future_objective). scene_flow computes
+         the exact flow they compare with, from the demos' depth, segmentation and every body's pose.
   L_target  with ModelConfig.target_readout only (not in the paper): the named object's and plate's world
          positions read out of the words' states, squared error in decimetres, a grounding auxiliary.
 
@@ -60,13 +61,14 @@ def motion_error(motion, flow):
 
 def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, image_size, static_tol=1e-3):
     """The exact 3D flow from t to t+h of each field cell's pixel, L_flow's target (eq:future_objective), and a
-    static mask. depth, seg (body id, -1 none), valid (B,V,h,w) at the cells' pixels (model.at_gaussians); K
-    (B,V,3,3), viewmat (B,V,4,4) at t; poses_t, poses_th (B,nbody,7) every body's world position and quaternion
-    (wxyz) at t and t+h. Each valid pixel is unprojected at t (model.unproject) and moved rigidly with its body's
-    pose change, in float64. Returns flow (B,V,h,w,3) float32 metres, 0 where invalid or on no body, and static
-    (B,V,h,w) bool: such pixels that moved less than static_tol metres."""
+    static mask. depth, seg (body id, -1 none), valid (B,V,h,w) at the cells' pixels (model.at_gaussians) of
+    images image_size wide (the field's stride is image_size / h, as in model.camera_rays); K (B,V,3,3), viewmat
+    (B,V,4,4) at t; poses_t, poses_th (B,nbody,7) every body's world position and quaternion (wxyz) at t and t+h.
+    Each valid pixel is unprojected at t (model.unproject) and moved rigidly with its body's pose change, in
+    float64. Returns flow (B,V,h,w,3) float32 metres, 0 where invalid or on no body, and static (B,V,h,w) bool:
+    the supervised pixels (valid, on a body) whose point moved less than static_tol metres."""
     X = model.unproject(depth.double(), K.double(), viewmat.double(), image_size)  # (B, V, h, w, 3)
-    b, body = torch.arange(len(seg))[:, None, None, None], seg.long().clamp_min(0)
+    b, body = torch.arange(len(seg), device=seg.device)[:, None, None, None], seg.long().clamp_min(0)
     p_t, p_th = poses_t.double()[b, body], poses_th.double()[b, body]   # (B, V, h, w, 7) the pixel's body
     R_t, R_th = splat.quat_to_rotmat(p_t[..., 3:]), splat.quat_to_rotmat(p_th[..., 3:])  # (B, V, h, w, 3, 3)
     local = ((X - p_t[..., :3])[..., None, :] @ R_t)[..., 0, :]         # R_t^T (X - p_t): in the body's frame
@@ -78,7 +80,7 @@ def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, image_size, sta
 
 def gaussian_flow(arrays, t, th, s):
     """scene_flow at every pixel-aligned Gaussian (field stride s) from steps t to th, (n,) indices, of a demo's
-    arrays (sim.collect): flow (n,V,h,w,3) metres, static and supervised (valid and on a body) (n,V,h,w)."""
+    numpy arrays (sim.collect): tensors flow (n,V,h,w,3) metres, static and supervised (valid, on a body) (n,V,h,w)."""
     depth, seg, valid = (torch.from_numpy(model.at_gaussians(arrays[k][t], s)) for k in ("depth", "seg", "valid"))
     K, viewmat, p_t, p_th = (torch.from_numpy(x) for x in (arrays["K"][t], arrays["viewmat"][t], arrays["poses"][t],
                                                            arrays["poses"][th]))

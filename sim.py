@@ -51,7 +51,7 @@ AGENTVIEW = dict(azimuth=-90.0, elevation=50.0, distance=0.62, lookat=(0.0, 0.0,
 # but a fixed camera makes the World State Tokens' ray embedding a constant that any camera shift takes out of
 # distribution. collect(camera_jitter=False) gives LIBERO's fixed camera.
 CAMERA_JITTER = dict(azimuth=3.0, elevation=2.0, distance=0.03)
-# Nominal magnitude of each shift at strength 1, drawn as PickPlaceEnv's docstring says (_draw).
+# Nominal magnitude of each shift at strength 1, drawn as PickPlaceEnv's docstring says (_draw; noise's unsigned).
 CAMERA_SHIFT = dict(azimuth=15.0, elevation=4.0, farther=0.15, nearer=0.05, pan=0.03, fovy=3.0)  # deg deg x x m deg
 LIGHT_SHIFT = dict(azimuth=15.0, elevation=5.0, diffuse=0.18, ambient=0.22, tint=0.12, fill=0.25)  # deg deg x x x
 NOISE_SHIFT = dict(blur=1.0, motion=2.0, zoom=0.06, fog=0.18, pixel=12.0)  # sigma px, half-length px, zoom, share, std
@@ -241,7 +241,8 @@ class PickPlaceEnv:
 
     Shifts (never in training) at a strength s in (0, 5], each named with its LIBERO-Plus counterpart; the integer
     strengths are the levels L = 1..5. A magnitude is a draw of U(0.8, 1.2) x s x its nominal value (CAMERA_SHIFT
-    etc.) with a random sign, so a camera, light or noise magnitude at s is s x the same episode's at strength 1.
+    etc.) with a random sign (noise's without), so a camera, light or noise magnitude at s is s x the same
+    episode's at strength 1.
     The discrete parts (layout's lures and mode, language's templates, background's kind and which surfaces are
     tinted) take a level k = floor(s), or floor(s) + 1 with probability s - floor(s), drawn first from the shift's
     stream only when s is fractional, so an integer s draws exactly its level's values; k = 0 is the training case
@@ -275,9 +276,8 @@ class PickPlaceEnv:
         self.body = {n: m.body(n).id for n in [*OBJECTS, *PLATES]}
         self.fingers = {m.body("finger_l").id, m.body("finger_r").id}
         self.confounders = [m.body(f"confounder{i}").id for i in range(len(CONFOUNDERS))]
-        self.defaults = {k: getattr(m, k).copy() for k in ("light_dir", "light_diffuse", "light_ambient", "geom_rgba",
-                                                           "geom_matid")}
-        self.corruption = None
+        shifted = ("light_dir", "light_diffuse", "light_ambient", "geom_rgba", "geom_matid")  # what shifts change
+        self.defaults, self.corruption = {k: getattr(m, k).copy() for k in shifted}, None
 
     def _configure(self, shift, strength):
         if shift not in SHIFTS:
@@ -362,7 +362,7 @@ class PickPlaceEnv:
             r = abs(_draw(srng, s["pan"] * strength))
             cam["lookat"] = (r * np.cos(pan), r * np.sin(pan), 0.0)
             cam["fovy"] += _draw(srng, s["fovy"] * strength)
-        m.cam_pos[c], m.cam_quat[c] = look_at(**{k: v for k, v in cam.items() if k != "fovy"})
+        m.cam_pos[c], m.cam_quat[c] = look_at(cam["azimuth"], cam["elevation"], cam["distance"], cam["lookat"])
         m.cam_fovy[c] = cam["fovy"]
 
     def _light(self, srng, strength):
@@ -471,9 +471,10 @@ class PickPlaceEnv:
         return np.array([*self.data.qpos[:3], self.data.qpos[3] + self.data.qpos[4]], dtype=np.float32)
 
     def _touching_fingers(self, body_id):
-        bodies = ({int(self.model.geom_bodyid[c.geom1]), int(self.model.geom_bodyid[c.geom2])}
-                  for c in self.data.contact[:self.data.ncon])
-        return any(body_id in pair and pair & self.fingers for pair in bodies)
+        """Whether a contact joins body_id and a finger."""
+        pairs = ({int(self.model.geom_bodyid[c.geom1]), int(self.model.geom_bodyid[c.geom2])}
+                 for c in self.data.contact[:self.data.ncon])
+        return any(body_id in pair and pair & self.fingers for pair in pairs)
 
     def _rests_on(self, body_id, plate, tol=0.04):
         d = self.data
@@ -527,8 +528,9 @@ class PickPlaceEnv:
 
     def expert_action(self):
         """Next expert action, from privileged state: reach above the object, descend, close, lift, carry, lower,
-        release, retreat. A phase is (goal, grip, done(goal)); once done it hands over to the next within the step;
-        close, lift and release count steps from 0; release (grip None) keeps the grip of the step that reaches it."""
+        release, retreat. A phase is (goal, grip, done): once done(goal) holds, the next takes over within the step.
+        done is a function: close and release count phase_steps from their entry (0), so they never end on their first
+        step. Release's grip None keeps the grip chosen this step (lower's, closed, as it is entered; then open)."""
         d = self.data
         tcp, gap = d.qpos[:3].copy(), d.qpos[3] + d.qpos[4]
         obj, plate = (d.xpos[self.body[n]].copy() for n in self.task)
@@ -543,7 +545,7 @@ class PickPlaceEnv:
                   "carry": (np.array([*plate[:2], 0.12]), 1.0, lambda g: near(g, 0.01)),
                   "lower": (plate + [0, 0, 2 * PLATE_HALF_H + OBJ_HALF + 0.006], 1.0, near),
                   "release": (tcp, None, lambda g: self.phase_steps >= 3),
-                  "retreat": (np.array([*tcp[:2], 0.15]), -1.0, lambda g: False)}
+                  "retreat": (np.array([*tcp[:2], 0.15]), -1.0, lambda g: False)}  # until the episode ends
         grasped = gap < 2 * OBJ_HALF + 0.004 and np.linalg.norm(obj - tcp) < 0.03
         if self.phase in ("lift", "carry", "lower") and not grasped and self.phase_steps > 3:
             self.phase = "reach"                                         # dropped it: start over

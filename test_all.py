@@ -121,6 +121,22 @@ def test_camera_conventions_table_plane_and_cross_view_depth():
     err = np.abs(obs["depth"][0][v[inside].astype(int), u[inside].astype(int)] - cam[inside, 2])
     assert inside.sum() > 1000 and np.median(err) < 3e-3 and np.mean(err < 5e-3) > 0.75
 
+
+def rigid_flow(X, pose_t, pose_th):
+    """The flow of world points X (n,3) on a body moving from pose_t to pose_th (7,: position, wxyz), by MuJoCo's
+    quaternion functions (the reference for losses.scene_flow's rotation matrices)."""
+    q_t, q_th = (p[3:].astype(float) / np.linalg.norm(p[3:]) for p in (pose_t, pose_th))
+    inv = np.zeros(4)
+    sim.mujoco.mju_negQuat(inv, q_t)
+    flow = []
+    for x in X:
+        local, moved = np.zeros(3), np.zeros(3)
+        sim.mujoco.mju_rotVecQuat(local, x - pose_t[:3], inv)           # the point in the body's frame at t
+        sim.mujoco.mju_rotVecQuat(moved, local, q_th)
+        flow.append(pose_th[:3] + moved - x)
+    return np.array(flow)
+
+
 def test_scene_flow_targets(demo):
     ep = demo[0]
     env = sim.PickPlaceEnv()
@@ -130,15 +146,24 @@ def test_scene_flow_targets(demo):
     t = int(np.argmax(speed))                                            # the cube moves most from t to t+h
     on = (ep["seg"][t] == cube) & ep["valid"][t]                         # (V, H, W)
     assert speed[t] > 0.01 and on.sum() > 10 and t + h < T
-    flow, static = (x[0].numpy() for x in losses.scene_flow(
-        *(torch.from_numpy(ep[k][t][None]) for k in ("depth", "K", "viewmat", "seg", "valid")),
-        torch.from_numpy(ep["poses"][t][None]), torch.from_numpy(ep["poses"][t + h][None]), 64))
+
+    def flow_to(poses_t, poses_th):                                      # flow, static (V, H, W, ...) from t
+        return (x[0].numpy() for x in losses.scene_flow(
+            *(torch.from_numpy(ep[k][t][None]) for k in ("depth", "K", "viewmat", "seg", "valid")),
+            torch.from_numpy(poses_t[None]), torch.from_numpy(poses_th[None]), 64))
+    flow, static = flow_to(ep["poses"][t], ep["poses"][t + h])
     disp = ep["poses"][t + h, cube, :3] - ep["poses"][t, cube, :3]
     np.testing.assert_allclose(flow[on].mean(0), disp, atol=5e-3)        # rigid, nearly pure translation
-    X = world_points(ep["depth"][t], ep["K"][t], ep["viewmat"][t])[on] + flow[on]
-    R = splat.quat_to_rotmat(*torch64(ep["poses"][t + h, cube, 3:])).numpy()  # moved points lie on the object
-    local = (X - ep["poses"][t + h, cube, :3]) @ R
-    assert np.all(np.linalg.norm(local, axis=-1) < 0.02 * np.sqrt(3) + 2e-3)
+    X = world_points(ep["depth"][t], ep["K"][t], ep["viewmat"][t])[on]
+    np.testing.assert_allclose(flow[on], rigid_flow(X, ep["poses"][t, cube], ep["poses"][t + h, cube]), atol=1e-5)
+    # The cube here turns by about 180 deg, whose rotation matrix is its own transpose; these poses are not
+    # (each turned a further 90 deg about z, at t by 60 deg more), so a transposed rotation shows too.
+    poses = [ep["poses"][t].copy(), ep["poses"][t + h].copy()]
+    for p, angle in zip(poses, (np.pi * 5 / 6, np.pi / 2)):
+        q = np.zeros(4)
+        sim.mujoco.mju_mulQuat(q, np.array([np.cos(angle / 2), 0, 0, np.sin(angle / 2)]), p[cube, 3:].astype(float))
+        p[cube, 3:] = q
+    np.testing.assert_allclose(next(flow_to(*poses))[on], rigid_flow(X, poses[0][cube], poses[1][cube]), atol=1e-5)
     world = (ep["seg"][t] == 0) & ep["valid"][t]                         # table and floor never move
     assert np.all(flow[world] == 0) and np.all(static[world]) and not static[on].any()
     assert np.all(flow[~ep["valid"][t]] == 0) and not static[~ep["valid"][t]].any()
@@ -2335,7 +2360,7 @@ class TrueWorldPolicy:
         ep = sim.load_demos(sorted(glob.glob(os.path.join(self.data_dir, "*.npz"))))[self.calls]
         self.calls += 1
         ts = np.arange(0, len(ep["state"]), 4)[rows.numpy()]
-        src = lambda x, t: x[t][:, :, s // 2::s, s // 2::s]  # noqa: E731  (rgb's channels last)
+        src = lambda x, t: x[t][:, :, s // 2::s, s // 2::s]  # noqa: E731  (rgb's last axis: channels)
         depth = src(ep["depth"], ts)
         means = model.unproject(*torch64(depth * (1.2 if self.wrong else 1.0), ep["K"][ts], ep["viewmat"][ts]),
                                 cfg.image_size).numpy()
