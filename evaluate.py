@@ -38,6 +38,8 @@ VAL_SEED = 2_000_000
 LEVELS = (1, 2, 3, 4, 5)
 DEFAULT_CKPT = "runs/full/ckpt.pt"  # python train.py writes it
 SHIPPED_CKPT = "results/main/full_s0/policy.pt"  # what the default evaluates right after cloning
+COLOURS = [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170), (40, 40, 200), (120, 120, 120),
+           (30, 180, 200), (140, 90, 20), (160, 160, 0), (40, 70, 140), (190, 100, 220), (0, 0, 0)]  # charts, BGR
 EXEC_STEPS = 2  # actions run per chunk: on validation seeds (benchmark v1) as good as 1, within the noise, at half
 # the policy calls; longer open-loop runs did worse
 
@@ -235,9 +237,8 @@ def compare(paths, chart=None):
                         for k in pairs[v]], sign=True)
     lines = main_table(cell, variants, shifts, {v: len(by_seed[v]) for v in variants}, pairs, diff)
     if len(variants) > 2:                        # the ablation table: every label against the first, paired by seed
-        lines += ["", f"| minus {variants[0]}, paired by seed | seeds | " + " | ".join(shifts) + " |",
-                  "|---" * (len(shifts) + 2) + "|"]
-        lines += [f"| {v} | {len(pairs[v])} | " + " | ".join(diff(v, s) for s in shifts) + " |" for v in variants[1:]]
+        lines += ["", markdown([{f"minus {variants[0]}, paired by seed": v, "seeds": len(pairs[v]),
+                                 **{s: diff(v, s) for s in shifts}} for v in variants[1:]])]
     lines += task_table(reports, variants)
     if chart:
         draw_chart(chart, cell, variants, shifts)
@@ -255,17 +256,20 @@ def runs_by_seed(reports):
 
 
 def main_table(cell, variants, shifts, seeds, pairs, diff):
-    """Markdown lines: per condition each label's mean success (Wilson interval, episodes), and the last label
-    minus the first, paired by seed."""
+    """The main table as markdown lines: per condition each label's mean success (Wilson interval, episodes), and
+    the last label minus the first, paired by seed."""
     n = len(pairs[variants[-1]]) if len(variants) > 1 else 0
-    head = "| condition | " + " | ".join(f"{v} ({seeds[v]} seed{'s' * (seeds[v] > 1)})" for v in variants)
-    last = f" | {variants[-1]} - {variants[0]} (paired, {n} seed{'s' * (n > 1)}) |" if n else " |"
-    lines = [head + last, "|---" * (len(variants) + 1 + bool(n)) + "|"]
+    rows = []
     for s in shifts:
-        row = [f"{100 * cell[v, s][0]:.1f} ({100 * cell[v, s][1]:.0f}-{100 * cell[v, s][2]:.0f}, n={cell[v, s][3]})"
-               for v in variants] + ([diff(variants[-1], s)] if n else [])
-        lines.append(f"| {'**Overall**' if s == 'overall' else s} | " + " | ".join(row) + " |")
-    return lines
+        row = {"condition": "**Overall**" if s == "overall" else s}
+        for v in variants:
+            mean, lo, hi, k = cell[v, s]
+            label = f"{v} ({seeds[v]} seed{'s' * (seeds[v] > 1)})"
+            row[label] = f"{100 * mean:.1f} ({100 * lo:.0f}-{100 * hi:.0f}, n={k})"
+        if n:
+            row[f"{variants[-1]} - {variants[0]} (paired, {n} seed{'s' * (n > 1)})"] = diff(variants[-1], s)
+        rows.append(row)
+    return [markdown(rows)]
 
 
 def task_table(reports, variants):
@@ -275,14 +279,15 @@ def task_table(reports, variants):
                 for v in variants}
     if not all(standard.values()):
         return []
-    lines = ["", "| standard, seeds pooled | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
+    rows, name = [], "standard, seeds pooled"
     for t in sim.TASKS:
-        hits = [[e["success"] for e in standard[v] if tuple(e["task"]) == t] for v in variants]
-        if any(hits):
-            lines.append(f"| {' -> '.join(t)} | " + " | ".join(share(sum(h), len(h)) for h in hits) + " |")
-    wrong = [share(sum(e["outcome"] in ("wrong_object", "wrong_plate") for e in standard[v]), len(standard[v]))
-             for v in variants]
-    return lines + ["| wrong object or plate | " + " | ".join(wrong) + " |"]
+        hits = {v: [e["success"] for e in standard[v] if tuple(e["task"]) == t] for v in variants}
+        if any(hits.values()):
+            rows.append({name: " -> ".join(t), **{v: share(sum(h), len(h)) for v, h in hits.items()}})
+    rows.append({name: "wrong object or plate", **{v: share(sum(e["outcome"] in ("wrong_object", "wrong_plate")
+                                                                for e in standard[v]), len(standard[v]))
+                                                   for v in variants}})
+    return ["", markdown(rows)]
 
 
 def share(k, n):
@@ -294,8 +299,6 @@ def draw_chart(path, cell, variants, shifts):
     """A bar chart PNG (OpenCV) of each label's mean success per condition, with its 95% Wilson interval."""
     import cv2
     bar, gap, h = 20, 24, 200
-    colours = [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170), (40, 40, 200), (120, 120, 120),
-               (30, 180, 200), (140, 90, 20), (160, 160, 0), (40, 70, 140), (190, 100, 220), (0, 0, 0)]  # BGR
     img = np.full((h + 70, 40 + len(shifts) * (len(variants) * bar + gap), 3), 255, np.uint8)
 
     def y(p):                                                            # success -> pixel row
@@ -305,7 +308,7 @@ def draw_chart(path, cell, variants, shifts):
         for j, v in enumerate(variants):
             mean, lo, hi = cell[v, s][:3]
             x = x0 + j * bar
-            cv2.rectangle(img, (x, y(mean)), (x + bar - 2, h + 10), colours[j % len(colours)], -1)
+            cv2.rectangle(img, (x, y(mean)), (x + bar - 2, h + 10), COLOURS[j % len(COLOURS)], -1)
             mid = x + bar // 2 - 1                                       # the Wilson interval, whiskers
             cv2.line(img, (mid, y(lo)), (mid, y(hi)), (0, 0, 0), 1)
             for p in (lo, hi):
@@ -313,7 +316,7 @@ def draw_chart(path, cell, variants, shifts):
         cv2.putText(img, s, (x0, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
     x = 40
     for j, v in enumerate(variants):                                     # legend, one label after the other
-        cv2.putText(img, v, (x, h + 55), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours[j % len(colours)], 1)
+        cv2.putText(img, v, (x, h + 55), cv2.FONT_HERSHEY_SIMPLEX, 0.45, COLOURS[j % len(COLOURS)], 1)
         x += cv2.getTextSize(v, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 30
     for p in (0, 0.5, 1):
         cv2.putText(img, f"{int(100 * p)}", (4, y(p) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
@@ -344,20 +347,18 @@ def curves(reports, chart=None):
     xs = np.array(strengths, float)
     success = {v: {k: np.array([r["rates"][f"{x:g}"]["success"] for x in strengths]) for k, r in runs[v].items()}
                for v in variants}
-    lines = [f"| {shift} strength | " + " | ".join(f"{v} ({len(runs[v])} seeds)" for v in variants)
-             + f" | {last} - {first} (paired, {len(seeds)} seeds) |", "|---" * (len(variants) + 2) + "|"]
-    for i, x in enumerate(strengths):
-        cells = [mean_se([success[v][k][i] for k in runs[v]]) for v in variants]
-        diff = mean_se([success[last][k][i] - success[first][k][i] for k in seeds], sign=True)
-        lines.append(f"| {x:g} | " + " | ".join(cells) + f" | {diff} |")
-    measures = {"s50": s50, "normalised area": normalised_area}
-    lines += ["", "| summary | " + " | ".join(variants) + f" | {last} - {first} (paired) |",
-              "|---" * (len(variants) + 2) + "|"]
-    for name, f in measures.items():
+    points = [{f"{shift} strength": f"{x:g}",
+               **{f"{v} ({len(runs[v])} seeds)": mean_se([success[v][k][i] for k in runs[v]]) for v in variants},
+               f"{last} - {first} (paired, {len(seeds)} seeds)":
+                   mean_se([success[last][k][i] - success[first][k][i] for k in seeds], sign=True)}
+              for i, x in enumerate(strengths)]
+    summary = []
+    for name, f in {"s50": s50, "normalised area": normalised_area}.items():
         value = {v: {k: f(xs, y) for k, y in success[v].items()} for v in variants}
-        cells = [mean_se([value[v][k] for k in runs[v]], 1) for v in variants]
-        diff = mean_se([value[last][k] - value[first][k] for k in seeds], 1, sign=True)
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {diff} |")
+        summary.append({"summary": name, **{v: mean_se([value[v][k] for k in runs[v]], 1) for v in variants},
+                        f"{last} - {first} (paired)": mean_se([value[last][k] - value[first][k] for k in seeds], 1,
+                                                              sign=True)})
+    lines = [markdown(points), "", markdown(summary)]
     series = [(v, np.mean(list(success[v].values()), 0), se(list(success[v].values()))) for v in variants]
     img = draw_curves(xs, series, f"{shift} strength", "success")
     if chart:
@@ -383,13 +384,11 @@ def world_table(world):
             rows = {r["strength"]: r for r in w["rows"] if r["render"] == render}
             value[m].append([rows[x][key] if key else rows[x]["flow EPE (cm)"] / rows[x]["no-motion EPE (cm)"]
                              for x in strengths])
-    lines = ["", f"| {world[0]['sweep']} strength ({len(world)} seeds) | " + " | ".join(pick) + " |",
-             "|---" * (len(pick) + 1) + "|"]
-    for i, x in enumerate(strengths):
-        lines.append(f"| {x:g} | " + " | ".join(mean_se([s[i] for s in value[m]], 1, digits=2) for m in pick) + " |")
+    rows = [{f"{world[0]['sweep']} strength ({len(world)} seeds)": f"{x:g}",
+             **{m: mean_se([s[i] for s in value[m]], 1) for m in pick}} for i, x in enumerate(strengths)]
     ratio = {m: np.array(v) / np.array(v)[:, :1] for m, v in value.items()}
     series = [(m, r.mean(0), se(r)) for m, r in ratio.items()]
-    return lines, draw_curves(np.array(strengths), series, f"{world[0]['sweep']} strength",
+    return ["", markdown(rows)], draw_curves(np.array(strengths), series, f"{world[0]['sweep']} strength",
                               "world error / its standard value", top=None)
 
 
@@ -416,13 +415,13 @@ def se(rows):
     return rows.std(0, ddof=1) / math.sqrt(len(rows)) if len(rows) > 1 else np.zeros(rows.shape[1:])
 
 
-def mean_se(values, scale=100, sign=False, digits=None):
-    """"mean +- standard error" of values ("-" for none) times scale (100: fractions as points); sign: with its
-    sign, as a paired difference."""
+def mean_se(values, scale=100, sign=False):
+    """"mean +- standard error" of values ("-" for none) times scale (100: fractions as points, 1 decimal; else 2);
+    sign: with its sign, as a paired difference."""
     v = np.asarray(values, float) * scale
     if not len(v):
         return "-"
-    d = (1 if scale == 100 else 2) if digits is None else digits
+    d = 1 if scale == 100 else 2
     mean = round(float(v.mean()), d) + 0.0                               # + 0.0: -0.0 prints as 0.0
     return (f"{mean:+.{d}f}" if sign else f"{mean:.{d}f}") + (f" +- {float(se(v)):.{d}f}" if len(v) > 1 else "")
 
@@ -431,7 +430,6 @@ def draw_curves(xs, series, xlabel, ylabel, top=1.0):
     """A line chart (OpenCV, BGR image): each series' mean against xs with a +-1 standard error band. series:
     [(label, mean, se)]; top: the y axis's top (None: the data's)."""
     import cv2
-    colours = [(200, 120, 40), (40, 110, 230), (60, 170, 60), (150, 60, 170)]  # BGR
     w, h, left, bottom = 420, 240, 50, 50
     top = top or float(max((m + e).max() for _, m, e in series)) * 1.1
     img = np.full((h + bottom + 20, w + left + 20, 3), 255, np.uint8)
@@ -443,7 +441,7 @@ def draw_curves(xs, series, xlabel, ylabel, top=1.0):
         return int(10 + h - h * y / top)
     cv2.rectangle(img, (left, 10), (left + w, 10 + h), (0, 0, 0), 1)
     for j, (label, mean, err) in enumerate(series):
-        c = colours[j % len(colours)]
+        c = COLOURS[j % len(COLOURS)]
         band = np.array([[px(x), py(y)] for x, y in zip(xs, mean + err)]
                         + [[px(x), py(y)] for x, y in zip(xs[::-1], (mean - err)[::-1])], np.int32)
         layer = img.copy()
@@ -761,23 +759,26 @@ def write_video(path, frames, success, fps=10):
     writer.release()
 
 
-def write_json(path, obj):
-    """Write to a temp file, then rename: an interrupted run never leaves half a report."""
-    with open(path + ".tmp", "w") as f:
-        json.dump(obj, f, indent=1)
+def write_file(path, data):
+    """bytes to path (its folder made if missing) through a temp file and a rename: an interrupted run never
+    leaves half a report or picture."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path + ".tmp", "wb") as f:
+        f.write(data)
     os.replace(path + ".tmp", path)
 
 
+def write_json(path, obj):
+    write_file(path, json.dumps(obj, indent=1).encode())
+
+
 def write_png(path, img):
-    """A BGR image as PNG, written to a temp file, then renamed (an interrupted run leaves no half picture)."""
+    """A BGR image as PNG."""
     import cv2
     ok, data = cv2.imencode(".png", img)
     if not ok:
         raise RuntimeError(f"OpenCV could not encode the picture {path}")
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(path + ".tmp", "wb") as f:
-        f.write(data.tobytes())
-    os.replace(path + ".tmp", path)
+    write_file(path, data.tobytes())
 
 
 def read_report(path):

@@ -69,10 +69,10 @@ def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, image_size, sta
     the supervised pixels (valid, on a body) whose point moved less than static_tol metres."""
     X = model.unproject(depth.double(), K.double(), viewmat.double(), image_size)  # (B, V, h, w, 3)
     b, body = torch.arange(len(seg), device=seg.device)[:, None, None, None], seg.long().clamp_min(0)
-    p_t, p_th = poses_t.double()[b, body], poses_th.double()[b, body]   # (B, V, h, w, 7) the pixel's body
-    R_t, R_th = splat.quat_to_rotmat(p_t[..., 3:]), splat.quat_to_rotmat(p_th[..., 3:])  # (B, V, h, w, 3, 3)
-    local = ((X - p_t[..., :3])[..., None, :] @ R_t)[..., 0, :]         # R_t^T (X - p_t): in the body's frame
-    moved = (R_th @ local[..., None])[..., 0] + p_th[..., :3]            # the same material point at t+h
+    (o_t, R_t), (o_th, R_th) = ((p[..., :3][b, body], splat.quat_to_rotmat(p[..., 3:])[b, body])  # one R per body,
+                                for p in (poses_t.double(), poses_th.double()))  # then each pixel's (B,V,h,w,3[,3])
+    local = ((X - o_t)[..., None, :] @ R_t)[..., 0, :]                   # R_t^T (X - o_t): in the body's frame
+    moved = (R_th @ local[..., None])[..., 0] + o_th                     # the same material point at t+h
     ok = valid & (seg >= 0)
     flow = torch.where(ok[..., None], moved - X, 0.0).float()
     return flow, ok & (flow.norm(dim=-1) < static_tol)
