@@ -2135,6 +2135,14 @@ def _write(kind, path, version, ckpt):
         sim.collect(1, seed=version, out_dir=os.path.dirname(path), verbose=False)
 
 
+def test_a_report_or_picture_into_a_new_folder_makes_it(tmp_path):
+    """--visualize --sweep writes world_<shift>.json into --out, which nothing before it creates."""
+    evaluate.write_json(str(tmp_path / "new" / "world_camera.json"), {"rows": []})
+    evaluate.write_png(str(tmp_path / "other" / "chart.png"), np.zeros((4, 4, 3), np.uint8))
+    assert json.load(open(tmp_path / "new" / "world_camera.json")) == {"rows": []}
+    assert (tmp_path / "other" / "chart.png").stat().st_size > 0
+
+
 @pytest.mark.parametrize("kind", ["checkpoint", "policy", "report", "figure", "ply", "demo", "world.json"])
 def test_a_write_cut_off_before_its_rename_leaves_the_previous_file(kind, tiny_run, tmp_path, monkeypatch):
     """Every file the two commands write goes to a temp file, then os.replace: a process killed while writing
