@@ -618,7 +618,7 @@ def feature_change(policy, shifts=("camera", "light", "background"), episodes=20
                for i in range(episodes)]
         batch = obs_to_batch(obs, device)
         with torch.no_grad():
-            return batch, policy.encode(batch)
+            return batch, policy.encode(batch, vl=True)
 
     def path(batch, prefix, draw=0):  # (E, 3) metres
         actions = policy.sample_actions(batch, noise[draw].to(device), prefix=prefix)  # (E, H_a, A) raw units
@@ -646,13 +646,10 @@ def attention_shares(policy, conditions=(("standard", 1), ("camera", 1.5)), epis
     """What the expert reads: per layer, the share of its action tokens' attention mass on the prefix's image, word,
     World State (Z^S) and World Prediction (Z^P) tokens and on its own suffix (state and action tokens), averaged
     over heads, action tokens, the flow steps of one action chunk and the first frames of `episodes` validation
-    seeds, per (shift, strength) condition. The weights are recomputed from each layer's queries and keys as
-    scaled_dot_product_attention forms them. Returns rows of a table."""
+    seeds, per (shift, strength) condition. The weights are recomputed from each layer's queries and keys with
+    model.attention, as the expert forms them. Returns rows of a table."""
     env, policy, cfg = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval(), policy.cfg
     device = next(policy.parameters()).device
-    ends = np.cumsum([0, *prefix_groups(cfg).values()])
-    groups = {g: slice(a, b) for g, a, b in zip(prefix_groups(cfg), ends[:-1], ends[1:])}
-    groups["suffix"] = slice(ends[-1], None)
     rows = []
     for shift, strength in conditions:
         obs = [env.reset(seed=seed + i, options={"shift": shift, "strength": strength})[0] for i in range(episodes)]
@@ -664,13 +661,17 @@ def attention_shares(policy, conditions=(("standard", 1), ("camera", 1.5)), epis
             policy.sample_actions(batch, noise.to(device), prefix=prefix)
         for h in hooks:
             h.remove()
-        mass = torch.zeros(cfg.n_layers, prefix_tokens(cfg) + 1 + cfg.chunk)
+        sizes = prefix_groups(cfg, policy.tokenizer.encode(batch["instruction"])[0].shape[1])
+        ends = np.cumsum([0, *sizes.values()])
+        groups = {g: slice(a, b) for g, a, b in zip(sizes, ends[:-1], ends[1:])}
+        groups["suffix"] = slice(ends[-1], None)
+        mass = torch.zeros(cfg.n_layers, ends[-1] + 1 + cfg.chunk)
         for j, out in enumerate(qkv):                                    # flow step j // n_layers, layer j % n_layers
             q, k, _ = out.unflatten(-1, (3, cfg.n_heads, -1)).permute(2, 0, 3, 1, 4)  # each (B, h, 1 + H_a, hd)
             keys = torch.cat([prefix.kv[j % cfg.n_layers][0], k], 2)       # (B, h, Lp + 1 + H_a, hd)
             keep = torch.cat([prefix.mask, torch.ones(episodes, k.shape[2], dtype=torch.bool, device=device)], 1)
-            logits = (q @ keys.transpose(-1, -2) / math.sqrt(q.shape[-1])).masked_fill(~keep[:, None, None], -math.inf)
-            mass[j % cfg.n_layers] += logits.softmax(-1)[:, :, 1:].mean((0, 1, 2)).cpu()  # the action tokens' queries
+            weights = model.attention(q, keys, keep)                    # (B, h, 1 + H_a, Lp + 1 + H_a)
+            mass[j % cfg.n_layers] += weights[:, :, 1:].mean((0, 1, 2)).cpu()  # the action tokens' queries
         mass /= len(qkv) // cfg.n_layers
         for layer in range(cfg.n_layers):
             rows.append({"condition": f"{shift}" + (f" {strength:g}" if shift != "standard" else ""), "layer": layer,
@@ -699,15 +700,11 @@ def chunk_latency(policies, obs, repeats=30):
     return [float(np.median(t)) for t in times]
 
 
-def prefix_groups(cfg):
-    """The prefix's token groups in their order, and their sizes."""
+def prefix_groups(cfg, words):
+    """The prefix's token groups in their order, and their sizes, with `words` word tokens (padding included)."""
     world = cfg.has_world_tokens
-    return {"image": cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2, "words": cfg.max_text_len,
+    return {"image": cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2, "words": words,
             "Z^S": cfg.n_state_tokens * world, "Z^P": cfg.n_pred_tokens * world}
-
-
-def prefix_tokens(cfg):
-    return sum(prefix_groups(cfg).values())
 
 
 def latency(policy, pi05_ckpt):
@@ -727,7 +724,8 @@ def latency(policy, pi05_ckpt):
     t = chunk_latency([p.to(device) for _, p in rows], obs)
     print("| policy | prefix tokens | ms / action chunk | ratio |\n|---|---|---|---|")
     for (n, p), ti in zip(rows, t):
-        print(f"| {n} | {prefix_tokens(p.cfg)} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
+        words = p.tokenizer.encode([obs["instruction"]])[0].shape[1]
+        print(f"| {n} | {sum(prefix_groups(p.cfg, words).values())} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
 
 
 def markdown(rows):

@@ -124,11 +124,13 @@ class Tokenizer:
         return (PAD, UNK) + tuple(sorted({w for s in instructions for w in Tokenizer.words(s)}))
 
     def encode(self, texts):
-        ids = torch.zeros(len(texts), self.max_len, dtype=torch.long)  # (B, L), 0 = pad
-        for b, text in enumerate(texts):
-            words = Tokenizer.words(text)[: self.max_len]
-            ids[b, : len(words)] = torch.tensor([self.index.get(w, 1) for w in words], dtype=torch.long)
-        return ids, ids != 0  # (B, L), (B, L) True where a real word
+        """Word ids (B, L) padded to the batch's longest instruction, L <= max_len (more padding would only add
+        tokens that no query attends to), and the mask (B, L), True where a real word."""
+        words = [Tokenizer.words(text)[: self.max_len] for text in texts]
+        ids = torch.zeros(len(texts), max([1, *map(len, words)]), dtype=torch.long)  # (B, L), 0 = pad
+        for b, w in enumerate(words):
+            ids[b, : len(w)] = torch.tensor([self.index.get(x, 1) for x in w], dtype=torch.long)
+        return ids, ids != 0
 
 
 def sinusoid(x, dim, min_period, max_period):
@@ -175,6 +177,13 @@ def unproject(depth, K, viewmat, image_size):
     return origin + depth[..., None] * direction
 
 
+def attention(q, k, mask):
+    """Softmax attention weights (B, h, Lq, Lk) of queries q (B, h, Lq, hd) on keys k (B, h, Lk, hd); mask (B, Lk),
+    True = attend. Written out rather than F.scaled_dot_product_attention: as fast on a CPU at these sizes."""
+    logits = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])
+    return logits.masked_fill(~mask[:, None, None, :], -math.inf).softmax(-1)
+
+
 class Block(nn.Module):
     """Pre-norm transformer layer. The backbone's has plain RMSNorm; the expert's (adaptive) has adaRMSNorm on the
     flow time (pi0.5: scale, shift and a residual gate) and also attends to the backbone's keys and values of the
@@ -192,16 +201,20 @@ class Block(nn.Module):
                                  nn.Linear(cfg.mlp_ratio * width, width))
         self.mod = nn.Linear(width, 6 * width) if adaptive else None
 
-    def forward(self, x, mask, cond=None, prefix_kv=None):
-        """x (B, L, width) -> (B, L, width) and this layer's (k, v); prefix_kv: the backbone's (k, v) of the same
-        layer, which the expert's queries attend to beside its own."""
+    def forward(self, x, mask, cond=None, prefix_kv=None, keep=None):
+        """x (B, L, width) -> (B, L', width) and this layer's (k, v); prefix_kv: the backbone's (k, v) of the same
+        layer, which the expert's queries attend to beside its own. keep: only the last `keep` tokens' outputs are
+        computed (L' = keep; default all): every token still gives its keys and values."""
         s1, b1, g1, s2, b2, g2 = (0, 0, 1, 0, 0, 1) if self.mod is None else self.mod(cond)[:, None].chunk(6, -1)
         qkv = self.qkv(self.norm1(x) * (1 + s1) + b1).unflatten(-1, (3, self.n_heads, -1))  # (B, L, 3, h, hd)
         q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (B, h, L, hd)
         kv = (k, v)
+        if keep is not None:  # the other tokens' outputs are never read: no attention or MLP for them
+            first = x.shape[1] - keep
+            q, x = q[:, :, first:], x[:, first:]
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)  # (B, h, Lp + L, hd)
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (B, h, L, hd)
+        a = attention(q, k, mask) @ v  # (B, h, L, hd)
         x = x + g1 * self.proj(a.transpose(1, 2).flatten(2))
         x = x + g2 * self.mlp(self.norm2(x) * (1 + s2) + b2)
         return x, kv
@@ -209,7 +222,7 @@ class Block(nn.Module):
 
 class Encoded(NamedTuple):
     """What Backbone.forward returns."""
-    hidden: torch.Tensor  # (B, Lp, d) final hidden states of the prefix
+    hidden: torch.Tensor  # (B, keep, d) final hidden states of the prefix's last `keep` tokens (default all Lp)
     kv: list  # per layer (k, v), each (B, h, Lp, hd): what the expert reads
     mask: torch.Tensor  # (B, Lp) key padding mask, True = attend
     img_feat: torch.Tensor  # (B, V, c, f, f) f^img, the stem's map at the field's resolution
@@ -239,14 +252,17 @@ class Backbone(nn.Module):
         self.layers = nn.ModuleList(Block(cfg, d, adaptive=False) for _ in range(cfg.n_layers))
         self.norm = nn.RMSNorm(d)
 
-    def forward(self, rgb, ids, text_mask, world=None, read_words=False):
-        """The Encoded prefix; its `text`, the words' mean state entering the last layer, only when read_words."""
+    def forward(self, rgb, ids, text_mask, world=None, read_words=False, keep=None):
+        """The Encoded prefix; its `text`, the words' mean state entering the last layer, only when read_words. keep:
+        the final states are computed for the prefix's last `keep` tokens only (default all): the expert reads every
+        layer's K/V, so only the head (H^S, H^P, the last tokens) and the probes read the final states."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
+        pix = pix.contiguous(memory_format=torch.channels_last)  # speed only: oneDNN's faster layout for the convs
         mid = self.stem[:self.fine_end](pix)  # (B*V, c, f, f) f^img
         feat = self.stem[self.fine_end:](mid).unflatten(0, (B, V))  # (B, V, d, g, g)
         img = self.stem_norm(feat.flatten(3).transpose(2, 3)) + self.img_pos + self.view_emb[:V, None]  # (B,V,g*g,d)
-        x = [img.flatten(1, 2), self.text_emb(ids) + self.text_pos]  # (B, V*g*g, d), (B, L, d)
+        x = [img.flatten(1, 2), self.text_emb(ids) + self.text_pos[:ids.shape[1]]]  # (B, V*g*g, d), (B, L, d)
         words = slice(x[0].shape[1], x[0].shape[1] + ids.shape[1])  # where the word tokens sit in the prefix
         mask = [torch.ones(B, x[0].shape[1], dtype=torch.bool, device=rgb.device), text_mask]
         if world is not None:
@@ -257,7 +273,7 @@ class Backbone(nn.Module):
         for i, block in enumerate(self.layers):
             if read_words and i == len(self.layers) - 1:
                 text = (x[:, words] * real).sum(1) / real.sum(1).clamp(min=1)  # (B, d) words entering the last layer
-            x, kv_l = block(x, mask)
+            x, kv_l = block(x, mask, keep=keep if i == len(self.layers) - 1 else None)
             kv.append(kv_l)  # bidirectional over the prefix
         return Encoded(self.norm(x), kv, mask, mid.unflatten(0, (B, V)), text)
 
@@ -427,7 +443,7 @@ class WorldHead(nn.Module):
 class Prefix(NamedTuple):
     kv: list  # per layer (k, v), each (B, h, Lp, hd)
     mask: torch.Tensor  # (B, Lp) key padding mask, True = attend
-    h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL
+    h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL, None unless encode(vl=True)
     h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05
     h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05
     img_feat: torch.Tensor  # (B, V, c, f, f) stem features, f^img
@@ -479,13 +495,17 @@ class Policy(nn.Module):
                 raise ValueError(f"{name} must be positive, got {x.tolist()}")
             getattr(self, name).copy_(x)
 
-    def encode(self, obs):
-        """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache."""
+    def encode(self, obs, vl=False):
+        """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache. The
+        final states are computed for the world tokens only (H^S, H^P: the head's input), and for every token (H^VL
+        too) when vl; the expert never reads them."""
         ids, text_mask = (x.to(obs["rgb"].device) for x in self.tokenizer.encode(obs["instruction"]))
         world = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None
-        enc = self.backbone(obs["rgb"], ids, text_mask, world, read_words=self.target_head is not None)
+        n_world = 0 if world is None else world.shape[1]
+        enc = self.backbone(obs["rgb"], ids, text_mask, world, read_words=self.target_head is not None,
+                            keep=None if vl else n_world)
         h = enc.hidden
-        n_vl = h.shape[1] - (0 if world is None else world.shape[1])
+        n_vl = h.shape[1] - n_world
         h_s = h_p = None
         if world is not None:
             h_s, h_p = h[:, n_vl:].split([self.cfg.n_state_tokens, self.cfg.n_pred_tokens], 1)  # H^S, H^P
@@ -493,7 +513,7 @@ class Policy(nn.Module):
         readout = None
         if self.target_head is not None:  # (B, 2, 3) metres; the layer outputs decimetres, unit-scale targets
             readout = self.target_head(enc.text).unflatten(1, (2, 3)) / 10
-        return Prefix(enc.kv, enc.mask, h[:, :n_vl], h_s, h_p, enc.img_feat, state, readout)
+        return Prefix(enc.kv, enc.mask, h[:, :n_vl] if vl else None, h_s, h_p, enc.img_feat, state, readout)
 
     def velocity(self, prefix, x_t, t):
         """v(x_t, t | prefix), normalised action units. x_t (B, H_a, A), t (B,) -> (B, H_a, A)."""

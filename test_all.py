@@ -1186,7 +1186,7 @@ def test_pi05_has_no_world_tokens_and_ignores_calibration():
     assert policy.world is None and policy.param_counts()["world tokens"] == 0
     prefix = policy.encode(batch)
     assert prefix.h_s is None and prefix.h_p is None
-    assert prefix.mask.shape[1] == 2 * (16 // 4) ** 2 + cfg.max_text_len
+    assert prefix.mask.shape[1] == 2 * (16 // 4) ** 2 + policy.tokenizer.encode(batch["instruction"])[0].shape[1]
     moved = dict(batch, viewmat=batch["viewmat"] + 0.1)
     noise = torch.randn(2, cfg.chunk, cfg.action_dim)
     assert torch.equal(policy.sample_actions(batch, noise), policy.sample_actions(moved, noise))
@@ -1309,6 +1309,30 @@ def test_flow_matching_overfits_tiny_batch():
     assert after < before / 10, (before, after)
 
 
+def test_the_prefix_computes_only_what_is_read():
+    """encode's two savings change no number that is read: the last layer's outputs for the world tokens only
+    (against every token's), and words padded to the batch's longest instruction (against padding to max_len)."""
+    cfg = tiny_cfg("full")
+    policy, batch = make_policy(cfg), make_batch(cfg)
+    noise = torch.randn(2, cfg.chunk, cfg.action_dim)
+    with torch.no_grad():
+        short, every = policy.encode(batch), policy.encode(batch, vl=True)
+        actions = policy.sample_actions(batch, noise)
+    assert short.h_vl is None and every.h_vl.shape[1] == every.mask.shape[1] - cfg.n_state_tokens - cfg.n_pred_tokens
+    assert torch.allclose(short.h_s, every.h_s, atol=1e-6) and torch.allclose(short.h_p, every.h_p, atol=1e-6)
+    assert all(torch.equal(a, b) for kv, kv0 in zip(short.kv, every.kv) for a, b in zip(kv, kv0))
+    encode = policy.tokenizer.encode
+    ids, real = encode(batch["instruction"])
+    assert ids.shape[1] < cfg.max_text_len
+    pad = (0, cfg.max_text_len - ids.shape[1])
+    policy.tokenizer.encode = lambda texts: (F.pad(encode(texts)[0], pad), F.pad(encode(texts)[1], pad))
+    with torch.no_grad():
+        padded = policy.encode(batch)
+        assert padded.mask.shape[1] == short.mask.shape[1] + pad[1]
+        assert torch.allclose(padded.h_s, short.h_s, atol=1e-5)
+        assert torch.allclose(policy.sample_actions(batch, noise), actions, atol=1e-5)
+
+
 def test_tokenizer_unseen_words_and_truncation():
     assert VOCAB[:2] == ("<pad>", "<unk>") and "pick" in VOCAB and "block." not in VOCAB and "Pick" not in VOCAB
     tok = model.Tokenizer(VOCAB, max_len=4)
@@ -1317,6 +1341,9 @@ def test_tokenizer_unseen_words_and_truncation():
     assert ids[0].tolist() == [VOCAB.index("pick"), VOCAB.index("up"), VOCAB.index("the"), 1]  # unseen -> unk
     assert mask[0].all() and not mask[1].any() and ids[1].tolist() == [0, 0, 0, 0]
     assert ids[2].tolist() == [VOCAB.index(w) for w in ("place", "the", "blue", "block")]  # truncated
+    ids, mask = tok.encode(["pick up", "the"])                          # padded to the longest, not to max_len
+    assert ids.shape == (2, 2) and mask.tolist() == [[True, True], [True, False]]
+    assert tok.encode([""])[0].tolist() == [[0]]                         # one pad token when no word at all
     cfg = tiny_cfg("tokens")
     policy, batch = make_policy(cfg), make_batch(cfg)
     batch["instruction"] = ["stack the purple cube", "?!"]
@@ -1842,22 +1869,23 @@ def test_feature_change_is_zero_without_a_shift_and_positive_with_one(tiny_run):
 
 
 def test_attention_shares_are_the_weights_the_expert_attends_with(monkeypatch):
-    """attention_shares recomputes each layer's weights from its queries and keys; against the weights formed from
-    the very q, k and mask that scaled_dot_product_attention receives in the expert's layers."""
+    """attention_shares recomputes each layer's weights from its queries and keys; against the weights that
+    model.attention returns inside the expert's layers."""
     cfg = model.ModelConfig(vocab=VOCAB, n_layers=2)
-    policy, seen, sdpa = model.Policy(cfg).eval(), [], model.F.scaled_dot_product_attention
+    policy, seen, attention = model.Policy(cfg).eval(), [], model.attention
     for p in policy.parameters():                                        # non-uniform attention
         p.data += 0.3 * torch.randn_like(p)
 
-    def recording(q, k, v, attn_mask=None):
-        if q.shape[2] == 1 + cfg.chunk:                                  # the expert's suffix queries
-            w = (q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])).masked_fill(~attn_mask, -math.inf).softmax(-1)
-            seen.append(w[:, :, 1:].mean((0, 1, 2)))
-        return sdpa(q, k, v, attn_mask=attn_mask)
-    monkeypatch.setattr(model.F, "scaled_dot_product_attention", recording)
+    def recording(q, k, mask):
+        w = attention(q, k, mask)
+        if q.shape[2] == 1 + cfg.chunk and len(seen) < cfg.flow_steps * cfg.n_layers:  # the expert's queries in
+            seen.append(w[:, :, 1:].mean((0, 1, 2)))  # its layers, not attention_shares' own calls after them
+        return w
+    monkeypatch.setattr(model, "attention", recording)
     rows = evaluate.attention_shares(policy, conditions=(("standard", 1),), episodes=2)
     mass = torch.stack(seen).unflatten(0, (-1, cfg.n_layers)).mean(0)    # (layers, keys): mean over flow steps
-    sizes = [*evaluate.prefix_groups(cfg).values(), 1 + cfg.chunk]
+    words = mass.shape[1] - sum(evaluate.prefix_groups(cfg, 0).values()) - (1 + cfg.chunk)  # the padded words
+    sizes = [*evaluate.prefix_groups(cfg, words).values(), 1 + cfg.chunk]
     for layer, row in enumerate(rows):
         expected = [float(m.sum()) for m in mass[layer].split(sizes)]
         assert [row[g] for g in ("image", "words", "Z^S", "Z^P", "suffix")] == pytest.approx(expected, abs=1e-5)

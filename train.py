@@ -168,7 +168,7 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
         policy.set_normalization(*demos.stats())
     policy.to(device).train()                                            # before the optimiser holds its state
     ema = model.Policy(mcfg)
-    opt = torch.optim.AdamW(param_groups(policy, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(param_groups(policy, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     streams, step = rng_streams(cfg, rank), 0
     if prior is not None:
         streams, step = restore(prior, policy, opt, cfg, rank, n_ranks, device, streams), prior["step"]
@@ -567,7 +567,7 @@ def bench(cfg, weights, model_fields, variants, steps=20):
     runs = {}
     for v in variants:
         policy = model.Policy(model.ModelConfig(**{**model_fields, "variant": v, "vocab": vocab}))
-        runs[v] = (policy, torch.optim.AdamW(policy.parameters(), lr=cfg.lr))
+        runs[v] = (policy, torch.optim.AdamW(policy.parameters(), lr=cfg.lr, fused=True))
     demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
     for policy, _ in runs.values():
         policy.set_normalization(*demos.stats())
