@@ -852,15 +852,21 @@ def check_device(name):
         raise ValueError(f"device {name!r}: this machine has no CUDA device; valid here: cpu")
 
 
-def check_out(path):
-    """ValueError unless `path` is, or can be made, a writable folder (creates nothing)."""
+def check_out(path, make=True):
+    """ValueError unless `path` is, or can be made, a writable folder; make: makes it (a folder that cannot be made
+    is refused here, whatever os.access says), else only checks (creates nothing)."""
     there = os.path.abspath(path)
     while not os.path.exists(there):                                     # the nearest part that exists
         there = os.path.dirname(there)
     if not os.path.isdir(there):
         raise ValueError(f"output folder {path}: {there} is a file, not a folder")
-    if not os.access(there, os.W_OK):
-        raise ValueError(f"output folder {path}: {there} cannot be written")
+    try:
+        if make:
+            os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"output folder {path} cannot be made ({e.strerror or e})") from e
+    if not os.access(path if make else there, os.W_OK):
+        raise ValueError(f"output folder {path}: {path if make else there} cannot be written")
 
 
 def parse_args(argv=None):
@@ -928,7 +934,7 @@ def check_args(p, args):
         p.error("--tasks sets the expert's scene; a checkpoint is evaluated on the tasks it was trained on")
     try:
         check_device(args.device)
-        check_out(args.out or ".")
+        check_out(args.out or ".", make=False)             # made by main, once the inputs are read
     except ValueError as e:
         p.error(str(e))
 
@@ -947,20 +953,21 @@ def main(argv=None):
         args.shift, args.strengths = args.sweep or args.shift, args.strengths if args.sweep else [args.strength]
     tag = "world" if args.visualize else f"sweep_{args.sweep}" if args.sweep else f"eval_{args.shift}" + (
         f"_s{args.strength:g}" if args.strength else "")
-    if args.expert:
-        out = args.out or os.path.join("runs", "expert", tag)
-        run(None, args, out, meta={"variant": "expert", "run": "expert"}, tasks=args.tasks)
-        return 0
-    if args.ckpt is None:
+    if args.ckpt is None and not args.expert:
         args.ckpt = DEFAULT_CKPT if os.path.exists(DEFAULT_CKPT) else SHIPPED_CKPT
         if args.ckpt == SHIPPED_CKPT:
             print(f"no {DEFAULT_CKPT} yet: evaluating the shipped {SHIPPED_CKPT} (python train.py trains your own)")
-    out = args.out or os.path.join("runs", os.path.basename(os.path.dirname(os.path.abspath(args.ckpt))), tag)
+    out = args.out or os.path.join("runs", "expert" if args.expert else os.path.basename(os.path.dirname(
+        os.path.abspath(args.ckpt))), tag)
     try:
-        ckpt = model.load_checkpoint(args.ckpt)
-        policy = model.Policy.from_checkpoint(ckpt)
-        if args.exec_steps > policy.cfg.chunk:
-            raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk length), got {args.exec_steps}")
+        if not args.expert:
+            ckpt = model.load_checkpoint(args.ckpt)
+            policy = model.Policy.from_checkpoint(ckpt)
+            if args.exec_steps > policy.cfg.chunk:
+                raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk length), got "
+                                 f"{args.exec_steps}")
+        if not (args.probe or args.latency):                             # they write nothing
+            check_out(out)                                               # made before the first episode
         if args.visualize:                                               # along the sweep: the world's errors alone
             if not args.sweep:
                 print("figure:", world_figure(policy, out), "and the decoded Gaussians as .ply files beside it")
@@ -974,6 +981,9 @@ def main(argv=None):
     except (FileNotFoundError, ValueError) as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
+    if args.expert:
+        run(None, args, out, meta={"variant": "expert", "run": "expert"}, tasks=args.tasks)
+        return 0
     tasks, policy = ckpt["train_config"]["tasks"], policy.deploy().to(args.device)
     if args.probe:
         print(markdown([{"shift": k, **v} for k, v in feature_change(policy, tasks=tasks).items()]))

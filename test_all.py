@@ -2064,6 +2064,8 @@ def test_evaluate_bad_input(tiny_run, tmp_path, capsys):
     ("train", ["--device", "tpu"], "unknown device 'tpu'; valid: cpu, cuda"),
     ("train", ["--device", "cuda"], "this machine has no CUDA device; valid here: cpu"),
     ("train", ["--resume", "--out", "{tmp}/none"], "no checkpoint at"),
+    ("evaluate", ["--expert", "--out", "/proc/x"], "output folder /proc/x cannot be made"),
+    ("train", ["--tiny", "--out", "/proc/x"], "output folder /proc/x cannot be made"),
     ("train", ["--base", "{tmp}/cut.pt", "--base-sha256", "{cut}"], "is not a torch file this code reads")])
 def test_every_bad_input_ends_in_one_line_and_writes_nothing(script, argv, message, tmp_path, monkeypatch, capsys):
     if "cuda" in argv and torch.cuda.is_available():

@@ -668,10 +668,11 @@ def main(argv=None):
 
 
 def preflight(cfg, model_fields, out, base_out, resume, overwrite):
-    """What a run checks before it writes anything: its folder can be written; resuming, that its checkpoint
-    opens; otherwise, that it replaces no run (or base) unless asked to (--overwrite); fine-tuning, the base.
-    Raises OSError or ValueError with the one line to print; returns the base (None from scratch or resuming)."""
-    evaluate.check_out(out)
+    """What a run checks before it writes anything: its folder can be written; resuming, that its checkpoint opens;
+    otherwise, that it replaces no run (or base) unless asked to (--overwrite); fine-tuning, the base; then it makes
+    the folder. Raises OSError or ValueError with the one line to print; returns the base (None from scratch or
+    resuming)."""
+    evaluate.check_out(out, make=False)
     ckpt = os.path.join(out, "ckpt.pt")
     if resume:
         model.load_checkpoint(ckpt)
@@ -680,10 +681,10 @@ def preflight(cfg, model_fields, out, base_out, resume, overwrite):
         if os.path.exists(path) and not overwrite:
             raise FileExistsError(f"{path} already exists ({describe(path)}); continue that run with --resume, "
                                   f"write elsewhere with --out, or replace it with --overwrite")
-    if cfg.from_scratch:
-        return None
-    base = load_base(cfg.base, cfg.base_sha256)
-    fine_tune_config(base, cfg.variant, model_fields)
+    base = None if cfg.from_scratch else load_base(cfg.base, cfg.base_sha256)
+    if base is not None:
+        fine_tune_config(base, cfg.variant, model_fields)
+    evaluate.check_out(out)                                              # made now, before the first step
     return base
 
 
