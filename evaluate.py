@@ -471,16 +471,16 @@ def world_figure(policy, out_dir, seed=VAL_SEED, t=20):
     batch = obs_to_batch([frames[t]], "cpu")
     policy = policy.eval()
     with torch.no_grad():
-        world = policy.decode_world(policy.encode(batch), batch, torch.arange(1))
+        gaussians = policy.decode_world(policy.encode(batch), batch, torch.arange(1))
         columns = [("ground truth t", frames[t]), ("current recon.", losses.render(
-            losses.per_view(world, cfg.n_views), seen_from(frames[t])))]
+            losses.per_view(gaussians, cfg.n_views), seen_from(frames[t])))]
         if cfg.has_future:
             slot, h = len(cfg.horizons) - 1, cfg.horizons[-1]
-            future = {k: world["future"][k][:, slot] for k in losses.GAUSS}
+            future = {k: gaussians["future"][k][:, slot] for k in losses.GAUSS}
             columns += [(f"ground truth t+{h}", frames[t + h]), (f"future pred. t+{h}", losses.render(
                 losses.per_view(future, cfg.n_views), seen_from(frames[t + h])))]
     os.makedirs(out_dir, exist_ok=True)
-    export_world(world, cfg, batch["viewmat"][0, 0], out_dir)
+    export_world(gaussians, cfg, batch["viewmat"][0, 0], out_dir)
     path = os.path.join(out_dir, "world.png")
     gt = frames[t]["depth"][frames[t]["valid"]]
     lo, hi = float(gt.min()), float(gt.max())
@@ -516,13 +516,14 @@ def figure_column(name, im, lo, hi):
     return np.concatenate([label, col], 0)
 
 
-def export_world(world, cfg, viewmat, out_dir):
+def export_world(gaussians, cfg, viewmat, out_dir):
     """The decoded worlds of one frame as INRIA .ply files (splat.write_ply): world_current.ply and, for each
     future horizon h, world_t+<h>.ply. Colours are the degree-1 SH seen from the agentview (viewmat (4,4)), the
     figure's camera, baked to degree 0. Returns the paths."""
-    worlds = [("current", {k: world[k][0] for k in losses.GAUSS})]
+    worlds = [("current", {k: gaussians[k][0] for k in losses.GAUSS})]
     if cfg.has_future:
-        worlds += [(f"t+{h}", {k: world["future"][k][0, s] for k in losses.GAUSS}) for s, h in enumerate(cfg.horizons)]
+        worlds += [(f"t+{h}", {k: gaussians["future"][k][0, s] for k in losses.GAUSS})
+                   for s, h in enumerate(cfg.horizons)]
     paths, eye = [], splat.camera_centers(viewmat[None])
     for name, g in worlds:
         colors = splat.sh_to_color(g["sh"][None], g["means"][None], eye)[0]  # (N, 3)
@@ -551,16 +552,16 @@ def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, shift="standard", 
         batch = obs_to_batch([{**{k: ep[k][t] for k in ("rgb", "state", "K", "viewmat")},
                                "instruction": ep["instruction"]} for t in ts], "cpu")
         with torch.no_grad():
-            world = policy.decode_world(policy.encode(batch), batch, torch.arange(len(ts)))
-        renders = [("current", world, ts)]
+            gaussians = policy.decode_world(policy.encode(batch), batch, torch.arange(len(ts)))
+        renders = [("current", gaussians, ts)]
         for slot, h in enumerate(cfg.horizons if cfg.has_future else ()):
             ok = ts + h < T
-            renders.append((f"future t+{h}", {k: world["future"][k][ok, slot] for k in losses.GAUSS}, ts[ok] + h))
-            if world["future"]["motion"] is not None:                    # residual futures: flow per Gaussian
+            renders.append((f"future t+{h}", {k: gaussians["future"][k][ok, slot] for k in losses.GAUSS}, ts[ok] + h))
+            if gaussians["future"]["motion"] is not None:                    # residual futures: flow per Gaussian
                 flow, static, supervised = losses.gaussian_flow(ep, ts[ok], ts[ok] + h, s)
                 moving = (supervised & ~static).reshape(len(flow), -1)
                 flow = flow.reshape(len(flow), -1, 3)                    # (n, N, 3) in the Gaussians' order
-                motion = world["future"]["motion"][ok, slot]
+                motion = gaussians["future"]["motion"][ok, slot]
                 _accumulate(sums, (f"future t+{h}", "flow"), (motion - flow).norm(dim=-1) * 100, moving)
                 _accumulate(sums, (f"future t+{h}", "no motion"), flow.norm(dim=-1) * 100, moving)
         for name, gauss, at in renders:
@@ -701,9 +702,9 @@ def chunk_latency(policies, obs, repeats=30):
 
 def prefix_groups(cfg):
     """The prefix's token groups in their order, and their sizes."""
-    world = cfg.has_world_tokens
+    tokens = cfg.has_world_tokens
     return {"image": cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2, "words": cfg.max_text_len,
-            "Z^S": cfg.n_state_tokens * world, "Z^P": cfg.n_pred_tokens * world}
+            "Z^S": cfg.n_state_tokens * tokens, "Z^P": cfg.n_pred_tokens * tokens}
 
 
 def prefix_tokens(cfg):

@@ -59,35 +59,6 @@ def motion_error(motion, flow):
     return ((motion - flow) / FLOW_UNIT).pow(2).sum(-1)
 
 
-def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, image_size, static_tol=1e-3):
-    """The exact 3D flow from t to t+h of each field cell's pixel, L_flow's target (eq:future_objective), and a
-    static mask. depth, seg (body id, -1 none), valid (B,V,h,w) at the cells' pixels (model.at_gaussians) of
-    images image_size wide (the field's stride is image_size / h, as in model.camera_rays); K (B,V,3,3), viewmat
-    (B,V,4,4) at t; poses_t, poses_th (B,nbody,7) every body's world position and quaternion (wxyz) at t and t+h.
-    Each valid pixel is unprojected at t (model.unproject) and moved rigidly with its body's pose change, in
-    float64. Returns flow (B,V,h,w,3) float32 metres, 0 where invalid or on no body, and static (B,V,h,w) bool:
-    the supervised pixels (valid, on a body) whose point moved less than static_tol metres."""
-    X = model.unproject(depth.double(), K.double(), viewmat.double(), image_size)  # (B, V, h, w, 3)
-    b, body = torch.arange(len(seg), device=seg.device)[:, None, None, None], seg.long().clamp_min(0)
-    (o_t, R_t), (o_th, R_th) = ((p[..., :3][b, body], splat.quat_to_rotmat(p[..., 3:])[b, body])  # one R per body,
-                                for p in (poses_t.double(), poses_th.double()))  # then each pixel's (B,V,h,w,3[,3])
-    local = ((X - o_t)[..., None, :] @ R_t)[..., 0, :]                   # R_t^T (X - o_t): in the body's frame
-    moved = (R_th @ local[..., None])[..., 0] + o_th                     # the same material point at t+h
-    ok = valid & (seg >= 0)
-    flow = torch.where(ok[..., None], moved - X, 0.0).float()
-    return flow, ok & (flow.norm(dim=-1) < static_tol)
-
-
-def gaussian_flow(arrays, t, th, s):
-    """scene_flow at every pixel-aligned Gaussian (field stride s) from steps t to th, (n,) indices, of a demo's
-    numpy arrays (sim.collect): tensors flow (n,V,h,w,3) metres, static and supervised (valid, on a body) (n,V,h,w)."""
-    depth, seg, valid = (torch.from_numpy(model.at_gaussians(arrays[k][t], s)) for k in ("depth", "seg", "valid"))
-    K, viewmat, p_t, p_th = (torch.from_numpy(x) for x in (arrays["K"][t], arrays["viewmat"][t], arrays["poses"][t],
-                                                           arrays["poses"][th]))
-    flow, static = scene_flow(depth, K, viewmat, seg, valid, p_t, p_th, arrays["depth"].shape[-1])
-    return flow, static, valid & (seg >= 0)
-
-
 def gaussian_window(size=11, sigma=1.5):
     """The 1D Gaussian (size,) summing to 1; the 2D window is its outer product, so a blur is two 1D passes."""
     x = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
@@ -139,21 +110,21 @@ def photometric(rgb, target, w):
     return (1 - w.ssim) * (rgb - target).abs().mean() + w.ssim * (1 - ssim(rgb, target))
 
 
-def current_loss(world, tgt, w, rasterize=splat.rasterize):
+def current_loss(gaussians, tgt, w, rasterize=splat.rasterize):
     """L_cur = lambda_rgb L_rgb + lambda_depth L_depth + lambda_alpha L_alpha + lambda_reg L_reg
-    (eq:current_objective). world: the Current World of R samples (R,N,...); tgt: their images seen from V views,
+    (eq:current_objective). gaussians: the Current World of R samples (R,N,...); tgt: their images seen from V views,
     (R*V, ...) sample-major: "rgb" (R*V,3,S,S), "depth" and "valid" (R*V,1,S,S), "K" at size S, "viewmat", and
     for every view (rendered or not) the depth and validity at each Gaussian's pixel, "gauss_depth" and
     "gauss_valid" (R,V_all,f,f). Returns the loss, its terms and the rendered images."""
-    V = len(tgt["K"]) // len(world["means"])
-    rgb, depth, alpha = render(per_view(world, V), tgt, rasterize)
+    V = len(tgt["K"]) // len(gaussians["means"])
+    rgb, depth, alpha = render(per_view(gaussians, V), tgt, rasterize)
     # Depth twice: the render, and bar D_t (eq:gaussian_attributes) of every view, so that each view's own
     # Gaussians are placed even where the other view's already draw its pixels.
     terms = {"rgb": photometric(rgb, tgt["rgb"], w),
              "depth": masked_mean((depth - tgt["depth"]).abs(), tgt["valid"]),
-             "depth_map": masked_mean((world["depth"] - tgt["gauss_depth"]).abs(), tgt["gauss_valid"]),
+             "depth_map": masked_mean((gaussians["depth"] - tgt["gauss_depth"]).abs(), tgt["gauss_valid"]),
              "alpha": masked_mean(1 - alpha, tgt["valid"]),
-             "reg": F.relu(world["scales"] - w.reg_scale).mean() / w.reg_scale}  # this code's form: no paper one
+             "reg": F.relu(gaussians["scales"] - w.reg_scale).mean() / w.reg_scale}  # this code's form: no paper one
     loss = w.rgb * terms["rgb"] + w.depth * (terms["depth"] + terms["depth_map"]) + w.alpha * terms["alpha"] \
         + w.reg * terms["reg"]
     return loss, terms, (rgb, depth, alpha)
@@ -179,13 +150,13 @@ def future_loss(future, tgt, w, rasterize=splat.rasterize):
     # persists from t to t+h and no motion exists to compare with the flow; its future has RGB and depth alone.
     if future["motion"] is not None:
         motion = future["motion"][:, slot]                               # (R, Hr, N, 3) m * delta_mu
-        moving = tgt["flow_valid"] & ok[..., None]                       # (R, Hr, N)
-        terms["flow"] = masked_mean(motion_error(motion, tgt["flow"]), moving)  # L_flow
+        supervised = tgt["flow_valid"] & ok[..., None]                   # (R, Hr, N) valid, on a body, in the episode
+        terms["flow"] = masked_mean(motion_error(motion, tgt["flow"]), supervised)  # L_flow
         loss = loss + w.flow * terms["flow"]
         if future["gate"] is not None:                                   # static consistency needs the gate m
             # The flow here is exact, zero on static pixels, so L_flow already asks them for no motion: L_stat
             # re-weights those pixels (the paper adds it for noisy estimated flow) rather than adding information.
-            terms["stat"] = masked_mean(motion_error(motion, 0), moving & tgt["static"])  # L_stat
+            terms["stat"] = masked_mean(motion_error(motion, 0), supervised & tgt["static"])  # L_stat
             loss = loss + w.stat * terms["stat"]
     return loss, terms, images
 
@@ -211,13 +182,13 @@ def total_loss(out, targets, w, rasterize=splat.rasterize):
     if out.get("readout") is not None:
         log["target"] = target_loss(out, targets["positions"])
         loss = loss + w.target * log["target"]
-    world = out["world"]
-    if world is not None and "cur" in targets:
-        l_cur, terms, _ = current_loss(world, targets["cur"], w, rasterize)
+    gaussians = out["gaussians"]
+    if gaussians is not None and "cur" in targets:
+        l_cur, terms, _ = current_loss(gaussians, targets["cur"], w, rasterize)
         loss = loss + w.cur * l_cur
         log.update({f"cur_{k}": v for k, v in terms.items()})
-    if world is not None and world.get("future") is not None and "fut" in targets:
-        l_fut, terms, _ = future_loss(world["future"], targets["fut"], w, rasterize)
+    if gaussians is not None and gaussians.get("future") is not None and "fut" in targets:
+        l_fut, terms, _ = future_loss(gaussians["future"], targets["fut"], w, rasterize)
         loss = loss + w.fut * l_fut
         log.update({f"fut_{k}": v for k, v in terms.items()})
     log = {k: float(v.detach()) for k, v in log.items()}
@@ -225,3 +196,33 @@ def total_loss(out, targets, w, rasterize=splat.rasterize):
         bad = [k for k, v in log.items() if not math.isfinite(v)]
         raise FloatingPointError(f"non-finite loss; non-finite terms: {bad or 'the sum'}")
     return loss, log
+
+
+# ------------------------------------------------------------------ L_flow's target: the exact scene flow
+def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, image_size, static_tol=1e-3):
+    """The exact 3D flow from t to t+h of each field cell's pixel, L_flow's target (eq:future_objective), and a
+    static mask. depth, seg (body id, -1 none), valid (B,V,h,w) at the cells' pixels (model.at_gaussians) of
+    images image_size wide (the field's stride is image_size / h, as in model.camera_rays); K (B,V,3,3), viewmat
+    (B,V,4,4) at t; poses_t, poses_th (B,nbody,7) every body's world position and quaternion (wxyz) at t and t+h.
+    Each valid pixel is unprojected at t (model.unproject) and moved rigidly with its body's pose change, in
+    float64. Returns flow (B,V,h,w,3) float32 metres, 0 where invalid or on no body, and static (B,V,h,w) bool:
+    the supervised pixels (valid, on a body) whose point moved less than static_tol metres."""
+    X = model.unproject(depth.double(), K.double(), viewmat.double(), image_size)  # (B, V, h, w, 3)
+    b, body = torch.arange(len(seg), device=seg.device)[:, None, None, None], seg.long().clamp_min(0)
+    (o_t, R_t), (o_th, R_th) = ((p[..., :3][b, body], splat.quat_to_rotmat(p[..., 3:])[b, body])  # one R per body,
+                                for p in (poses_t.double(), poses_th.double()))  # then each pixel's (B,V,h,w,3[,3])
+    local = ((X - o_t)[..., None, :] @ R_t)[..., 0, :]                   # R_t^T (X - o_t): in the body's frame
+    moved = (R_th @ local[..., None])[..., 0] + o_th                     # the same material point at t+h
+    ok = valid & (seg >= 0)
+    flow = torch.where(ok[..., None], moved - X, 0.0).float()
+    return flow, ok & (flow.norm(dim=-1) < static_tol)
+
+
+def gaussian_flow(arrays, t, th, s):
+    """scene_flow at every pixel-aligned Gaussian (field stride s) from steps t to th, (n,) indices, of a demo's
+    numpy arrays (sim.collect): tensors flow (n,V,h,w,3) metres, static and supervised (valid, on a body) (n,V,h,w)."""
+    depth, seg, valid = (torch.from_numpy(model.at_gaussians(arrays[k][t], s)) for k in ("depth", "seg", "valid"))
+    K, viewmat, p_t, p_th = (torch.from_numpy(x) for x in (arrays["K"][t], arrays["viewmat"][t], arrays["poses"][t],
+                                                           arrays["poses"][th]))
+    flow, static = scene_flow(depth, K, viewmat, seg, valid, p_t, p_th, arrays["depth"].shape[-1])
+    return flow, static, valid & (seg >= 0)

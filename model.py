@@ -239,8 +239,9 @@ class Backbone(nn.Module):
         self.layers = nn.ModuleList(Block(cfg, d, adaptive=False) for _ in range(cfg.n_layers))
         self.norm = nn.RMSNorm(d)
 
-    def forward(self, rgb, ids, text_mask, world=None, read_words=False):
-        """The Encoded prefix; its `text`, the words' mean state entering the last layer, only when read_words."""
+    def forward(self, rgb, ids, text_mask, tokens=None, read_words=False):
+        """The Encoded prefix of images, words and the world tokens Z^S, Z^P (tokens, WorldTokens' output); its `text`,
+        the words' mean state entering the last layer, only when read_words."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
         mid = self.stem[:self.fine_end](pix)  # (B*V, c, f, f) f^img
@@ -249,9 +250,9 @@ class Backbone(nn.Module):
         x = [img.flatten(1, 2), self.text_emb(ids) + self.text_pos]  # (B, V*g*g, d), (B, L, d)
         words = slice(x[0].shape[1], x[0].shape[1] + ids.shape[1])  # where the word tokens sit in the prefix
         mask = [torch.ones(B, x[0].shape[1], dtype=torch.bool, device=rgb.device), text_mask]
-        if world is not None:
-            x.append(world)  # (B, N_s + N_p, d)
-            mask.append(torch.ones(B, world.shape[1], dtype=torch.bool, device=rgb.device))
+        if tokens is not None:
+            x.append(tokens)  # (B, N_s + N_p, d)
+            mask.append(torch.ones(B, tokens.shape[1], dtype=torch.bool, device=rgb.device))
         x, mask = torch.cat(x, 1), torch.cat(mask, 1)  # (B, Lp, d), (B, Lp)
         kv, real, text = [], text_mask[..., None].to(rgb.dtype), None  # real (B, L, 1)
         for i, block in enumerate(self.layers):
@@ -382,14 +383,14 @@ class WorldHead(nn.Module):
             self.pred_proj = nn.Linear(d, C)
             if cfg.variant == "uncoupled":
                 self.future = GaussianDecoder(cfg)  # each horizon regenerates its own Gaussians (depth on current rays)
-            else:  # H_delta: an MLP on [F^G_i, H^P_h + e_h], first layer split so the F^G part is computed once
+            else:  # H_delta (h_delta): pred_proj, field_proj and delta
                 self.field_proj = nn.Linear(C, C)
                 self.delta = nn.Sequential(nn.GELU(), nn.Linear(C, 3 + cfg.gating))
 
     def forward(self, h_state, h_pred, img_feat, K, viewmat):
         """H^S (B, N_s, d), H^P (B, N_p, d), f^img (B, V, c, f, f), the cameras of t -> the Current World, a dict of
         its Gaussians "means" (B, N, 3), "quats" (B, N, 4), "scales" (B, N, 3), "opacities" (B, N), "sh" (B, N, 4, 3)
-        and "depth" (B, V, f, f), N = V * f * f in (view, row, col) order; with a future, world["future"] holds the
+        and "depth" (B, V, f, f), N = V * f * f in (view, row, col) order; with a future, its "future" holds the
         same five keys per horizon slot, (B, N_p, N, ...), and "delta", "gate", "motion" (B, N_p, N, 3 / - / 3): the
         residual delta_mu, the gate m and m * delta_mu (None where the variant has none)."""
         cfg, B, g = self.cfg, h_state.shape[0], math.isqrt(self.cfg.n_state_tokens)
@@ -402,26 +403,34 @@ class WorldHead(nn.Module):
         # sg[f^img]: f^img is the from-scratch stem the policy itself uses (the paper's is a pretrained encoder);
         # RGB reconstruction must not retrain the policy's only visual features
         img = self.img_proj(img_feat.detach().flatten(0, 1)).unflatten(0, (B, V))  # (B, V, C, f, f)
-        world = self.current(field, img, K, viewmat)
+        gaussians = self.current(field, img, K, viewmat)
         if not cfg.has_future:
-            return world
-        cond = self.pred_proj(h_pred + self.horizon_emb)  # (B, Hn, C) from H^P_h and e_h
+            return gaussians
         if cfg.variant == "uncoupled":  # new Gaussians per horizon: no shared primitive has a motion to supervise
-            field_h = field[:, None] + cond[:, :, None, :, None, None]  # (B, Hn, V, C, f, f)
+            horizon = self.pred_proj(h_pred + self.horizon_emb)  # (B, Hn, C) from H^P_h and e_h
+            field_h = field[:, None] + horizon[:, :, None, :, None, None]  # (B, Hn, V, C, f, f)
             fut = self.future(field_h.flatten(0, 1), *(per_slot(x, Hn).flatten(0, 1) for x in (img, K, viewmat)))
             fut = {k: v.unflatten(0, (B, Hn)) for k, v in fut.items() if k != "depth"}  # (B, Hn, N, ...)
-            world["future"] = {**fut, "delta": None, "gate": None, "motion": None}
-            return world
-        feat = self.field_proj(field.permute(0, 1, 3, 4, 2).reshape(B, 1, -1, cfg.field_dim))  # (B, 1, N, C) F^G_i
-        out = self.delta(feat + cond[:, :, None])  # (B, Hn, N, 3 + gating)
-        delta = out[..., :3]  # (B, Hn, N, 3) metres, eq:future_residual
-        gate = torch.sigmoid(out[..., 3]) if cfg.gating else None  # (B, Hn, N) m in [0,1]; None: m = 1
-        motion = delta if gate is None else gate[..., None] * delta  # (B, Hn, N, 3) m * delta_mu
+            gaussians["future"] = {**fut, "delta": None, "gate": None, "motion": None}
+            return gaussians
+        delta_mu, gate = self.h_delta(field, h_pred)
+        motion = delta_mu if gate is None else gate[..., None] * delta_mu  # (B, Hn, N, 3) m * delta_mu
         # the means move (eq:future_center), the other attributes are inherited (eq:future_world)
-        world["future"] = {"means": world["means"][:, None] + motion,
-                           **{k: per_slot(world[k], Hn) for k in ("quats", "scales", "opacities", "sh")},
-                           "delta": delta, "gate": gate, "motion": motion}
-        return world
+        gaussians["future"] = {"means": gaussians["means"][:, None] + motion,
+                               **{k: per_slot(gaussians[k], Hn) for k in ("quats", "scales", "opacities", "sh")},
+                               "delta": delta_mu, "gate": gate, "motion": motion}
+        return gaussians
+
+    def h_delta(self, field, h_pred):
+        """H_delta, the future residual (eq:future_residual): (delta_mu, m) = H_delta(F^G_i, H^P_h, e_h), an MLP
+        (delta) on [F^G_i, H^P_h + e_h] whose first layer is split in two, field_proj on F^G_i (computed once for
+        every horizon) plus pred_proj on H^P_h + e_h. field F^G (B, V, C, f, f), h_pred H^P (B, Hn, d) -> delta_mu
+        (B, Hn, N, 3) metres and the gate m (B, Hn, N) in [0, 1] (None without gating: m = 1)."""
+        B, C = field.shape[0], self.cfg.field_dim
+        horizon = self.pred_proj(h_pred + self.horizon_emb)[:, :, None]  # (B, Hn, 1, C) from H^P_h and e_h
+        cell = self.field_proj(field.permute(0, 1, 3, 4, 2).reshape(B, 1, -1, C))  # (B, 1, N, C) from F^G_i
+        y = self.delta(cell + horizon)  # (B, Hn, N, 3 + gating)
+        return y[..., :3], torch.sigmoid(y[..., 3]) if self.cfg.gating else None
 
 
 class Prefix(NamedTuple):
@@ -482,12 +491,12 @@ class Policy(nn.Module):
     def encode(self, obs):
         """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache."""
         ids, text_mask = (x.to(obs["rgb"].device) for x in self.tokenizer.encode(obs["instruction"]))
-        world = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None
-        enc = self.backbone(obs["rgb"], ids, text_mask, world, read_words=self.target_head is not None)
+        tokens = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None  # Z^S, Z^P (B, N_s+N_p, d)
+        enc = self.backbone(obs["rgb"], ids, text_mask, tokens, read_words=self.target_head is not None)
         h = enc.hidden
-        n_vl = h.shape[1] - (0 if world is None else world.shape[1])
+        n_vl = h.shape[1] - (0 if tokens is None else tokens.shape[1])
         h_s = h_p = None
-        if world is not None:
+        if tokens is not None:
             h_s, h_p = h[:, n_vl:].split([self.cfg.n_state_tokens, self.cfg.n_pred_tokens], 1)  # H^S, H^P
         state = (obs["state"] - self.state_mean) / self.state_std  # (B, S)
         readout = None
@@ -501,8 +510,8 @@ class Policy(nn.Module):
 
     def forward(self, batch, noise=None, time=None, world_index=None):
         """Training forward: flow-matching velocity v and its target u, the read-out positions (target_readout) and
-        (with a head) the decoded worlds of the samples world_index (default all; decoding only the samples that
-        will be rendered saves the head's cost)."""
+        (with a head) "gaussians", the decoded worlds (WorldHead) of the samples world_index (default all; decoding
+        only the samples that will be rendered saves the head's cost)."""
         prefix = self.encode(batch)
         actions = (batch["actions"] - self.action_mean) / self.action_std  # (B, H_a, A)
         noise = torch.randn_like(actions) if noise is None else noise  # (B, H_a, A)
@@ -513,11 +522,11 @@ class Policy(nn.Module):
         t = time[:, None, None]  # (B, 1, 1)
         x_t = t * noise + (1 - t) * actions  # (B, H_a, A), t = 1 is pure noise
         v = self.velocity(prefix, x_t, time)  # (B, H_a, A)
-        world = None
+        gaussians = None
         if self.head is not None:
             rows = torch.arange(len(v), device=v.device) if world_index is None else world_index
-            world = self.decode_world(prefix, batch, rows)
-        return {"v": v, "u": noise - actions, "world": world, "readout": prefix.readout}
+            gaussians = self.decode_world(prefix, batch, rows)
+        return {"v": v, "u": noise - actions, "gaussians": gaussians, "readout": prefix.readout}
 
     def decode_world(self, prefix, obs, rows):
         """The World Representation Head on the samples `rows` of obs (training only); prefix = encode(obs)."""

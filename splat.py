@@ -1,7 +1,8 @@
-"""Differentiable 3D Gaussian splatting rasterizer in pure PyTorch.
+"""Differentiable 3D Gaussian splatting rasterizer in pure PyTorch for a CPU: its definition, then a speed layer.
 
-The classic 3DGS renderer (Kerbl et al. 2023) with the semantics of gsplat 1.5.3's default `rasterization` (classic,
-packed=False, 16x16 tiles, "RGB+ED", no background: black), written for a CPU and to be read top to bottom:
+The definition: the classic 3DGS renderer (Kerbl et al. 2023) with the semantics of gsplat 1.5.3's default
+`rasterization` (classic, packed=False, 16x16 tiles, "RGB+ED", no background: black), to be read top to bottom in
+`project_gaussians` (steps 1-3) and `rasterize_dense` (4-5, every (pixel, Gaussian) pair with plain autograd):
 
 1. Covariance (3DGS eq. 6).  Sigma = M M^T with M = R(q) diag(s) for unit quaternion q and scales s: positive
    semi-definite by construction.
@@ -24,11 +25,10 @@ packed=False, 16x16 tiles, "RGB+ED", no background: black), written for a CPU an
    sum w z / max(alpha, 1e-10) (expected depth).  T only falls along the list, so the loop is a threshold on a
    cumulative product.
 
-`rasterize_dense` is that definition for every (pixel, Gaussian) pair with plain autograd: read it first. The
-tiled `rasterize`, which training calls, gives the same image and gradients (the tests) for a fraction of the work
-(`python train.py --bench` times a `full` training step with each). Only its computing is
-ours.  The box with k = sqrt(2 ln(255 o)) bounds the ellipse o exp(-sigma) = 1/255, so for o <= 1 pixels outside it
-are skipped anyway: work goes in 8x8 blocks, each listing the Gaussians whose box reaches it, with the image of
+The speed layer, `rasterize`, which training calls: rasterize_dense's image and gradients (the tests) for a
+fraction of the work (`python train.py --bench` times a `full` training step with each); only its computing is
+ours.  The box with k = sqrt(2 ln(255 o)) bounds the ellipse o exp(-sigma) = 1/255, so for o <= 1 pixels outside
+it are skipped anyway: work goes in 8x8 blocks, each listing the Gaussians whose box reaches it, with the image of
 16x16 tiles.  For o > 1 (allowed, as in gsplat; k is capped at 3.33) a block takes its whole tile's list.
 (gsplat's pure-PyTorch _torch_impl.py uses k = 3.33 always: other tile lists, the same image for o <= 1, as
 sqrt(2 ln 255) < 3.33.)  sigma is computed as a sum of squares, (s dx + t dy)^2 + e dy^2, never < 0, so log alpha
@@ -37,7 +37,7 @@ Blocks, longest list first, go in cache-sized runs, each padded only to its own 
 transcription of gsplat 1.5.3's kernels (the tests; 500 to 3000 Gaussians, 64x64 to 128x128): rgb, depth and alpha
 within 1e-10 in float64 and 1e-4 in float32 (the tests' bounds).
 
-Also here: sh_to_color (degree-1 spherical harmonics) and camera_centers.
+Between the two: sh_to_color (degree-1 spherical harmonics) and camera_centers; last, input checks and write_ply.
 """
 import functools
 import math

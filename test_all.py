@@ -1050,10 +1050,10 @@ def make_policy(cfg, seed=0):
     return policy
 
 
-def flat_world(world):
+def flat_gaussians(gaussians):
     """Every tensor of a head output, in a fixed order."""
-    out = [v for k, v in sorted(world.items()) if torch.is_tensor(v)]
-    return out + [v for k, v in sorted(world.get("future", {}).items()) if v is not None]
+    out = [v for k, v in sorted(gaussians.items()) if torch.is_tensor(v)]
+    return out + [v for k, v in sorted(gaussians.get("future", {}).items()) if v is not None]
 
 
 @pytest.mark.parametrize("variant", model.VARIANTS)
@@ -1066,9 +1066,9 @@ def test_shapes_every_variant(variant):
     assert out["v"].shape == out["u"].shape == (B, Ha, A)
     assert policy.sample_actions(batch).shape == (B, Ha, A)
     if not cfg.has_head:
-        assert out["world"] is None and policy.head is None
+        assert out["gaussians"] is None and policy.head is None
         return
-    w = out["world"]
+    w = out["gaussians"]
     assert w["means"].shape == (B, N, 3) and w["quats"].shape == (B, N, 4) and w["scales"].shape == (B, N, 3)
     assert w["opacities"].shape == (B, N) and w["sh"].shape == (B, N, 4, 3) and w["depth"].shape == (B, V, f, f)
     assert bool((w["depth"] > 0).all() and w["depth"].isfinite().all())
@@ -1129,7 +1129,8 @@ def test_prefix_never_sees_expert_tokens(variant):
     assert not torch.allclose(out1["v"], out2["v"])
     assert len(captured) == 2 and torch.equal(captured[0], captured[1])  # H^VL, H^S, H^P unchanged
     if cfg.has_head:
-        assert all(torch.equal(a, b) for a, b in zip(flat_world(out1["world"]), flat_world(out2["world"])))
+        assert all(torch.equal(a, b) for a, b in zip(flat_gaussians(out1["gaussians"]),
+                                                     flat_gaussians(out2["gaussians"])))
     prefix = policy.encode(batch)
     kv = [(k.clone(), v.clone()) for k, v in prefix.kv]
     policy.velocity(prefix, noise, torch.tensor([0.5, 0.5]))
@@ -1158,10 +1159,10 @@ def test_detached_image_features_keep_the_head_out_of_the_stem():
     the geometry (through the world tokens) does reach the backbone."""
     cfg = tiny_cfg("current")
     policy, batch = make_policy(cfg), make_batch(cfg)
-    world = policy(batch)["world"]
-    world["sh"].sum().backward(retain_graph=True)                        # H_app(sg[F^geo], f^img)
+    gaussians = policy(batch)["gaussians"]
+    gaussians["sh"].sum().backward(retain_graph=True)                    # H_app(sg[F^geo], f^img)
     assert all(p.grad is None or (p.grad == 0).all() for p in policy.backbone.stem.parameters())
-    world["means"].sum().backward()
+    gaussians["means"].sum().backward()
     assert any(p.grad is not None and (p.grad != 0).any() for p in policy.backbone.layers.parameters())
 
 
@@ -1216,7 +1217,7 @@ def test_deploy_drops_head_and_keeps_actions(variant):
     assert not any("head" in k for k in deployed.state_dict())
     assert deployed.head is None and not deployed.training and not deployed.cfg.has_head
     assert deployed.param_counts()["head"] == 0 < policy.param_counts()["head"]
-    assert deployed.world is not None and deployed(dict(obs))["world"] is None
+    assert deployed.world is not None and deployed(dict(obs))["gaussians"] is None
     noise = torch.randn(2, cfg.chunk, cfg.action_dim)
     assert torch.equal(policy.sample_actions(obs, noise), deployed.sample_actions(obs, noise))
     rebuilt = model.Policy(model.ModelConfig(**dataclasses.asdict(deployed.cfg)))  # checkpoint round trip
@@ -1343,7 +1344,8 @@ def test_future_keys_never_enter_the_policy():
     t = torch.tensor([0.2, 0.6])
     out, out_extra = policy(obs, noise=noise, time=t), policy(extra, noise=noise, time=t)
     assert torch.equal(out["v"], out_extra["v"])
-    assert all(torch.equal(a, b) for a, b in zip(flat_world(out["world"]), flat_world(out_extra["world"])))
+    assert all(torch.equal(a, b) for a, b in zip(flat_gaussians(out["gaussians"]),
+                                                 flat_gaussians(out_extra["gaussians"])))
 
 
 def test_normalization_lives_in_the_policy():
@@ -1409,16 +1411,17 @@ def test_masked_terms_ignore_invalid_pixels():
     assert float(losses.masked_mean(pred, torch.zeros_like(valid))) == 0.0
 
 
-def fake_world(R=1, N=30, Hn=4, S=8, V=1, slots=(2,), seed=5):
+def fake_gaussians(R=1, N=30, Hn=4, S=8, V=1, slots=(2,), seed=5):
     """A Current World of R samples, its gated residual futures and random targets for V views at size S."""
     g = torch.Generator().manual_seed(seed)
     sc = bench_scene(R, N, S, seed=seed)
-    world = {"means": sc["means"], "quats": sc["quats"], "scales": sc["scales"] * 3, "opacities": sc["opacities"],
-             "sh": torch.rand(R, N, 4, 3, generator=g) - 0.5, "depth": torch.rand(R, 2, 3, 5, generator=g)}
+    gaussians = {"means": sc["means"], "quats": sc["quats"], "scales": sc["scales"] * 3,
+                 "opacities": sc["opacities"], "sh": torch.rand(R, N, 4, 3, generator=g) - 0.5,
+                 "depth": torch.rand(R, 2, 3, 5, generator=g)}
     delta, gate = torch.randn(R, Hn, N, 3, generator=g) * 0.01, torch.rand(R, Hn, N, generator=g)
-    world["future"] = {**{k: world[k][:, None].expand(R, Hn, *world[k].shape[1:]) for k in losses.GAUSS},
-                       "delta": delta, "gate": gate, "motion": gate[..., None] * delta}
-    world["future"]["means"] = world["means"][:, None] + gate[..., None] * delta
+    gaussians["future"] = {**{k: gaussians[k][:, None].expand(R, Hn, *gaussians[k].shape[1:])
+                              for k in losses.GAUSS}, "delta": delta, "gate": gate, "motion": gate[..., None] * delta}
+    gaussians["future"]["means"] = gaussians["means"][:, None] + gate[..., None] * delta
     images = lambda M: {"rgb": torch.rand(M, 3, S, S, generator=g),  # noqa: E731
                         "depth": torch.rand(M, 1, S, S, generator=g),
                         "valid": torch.rand(M, 1, S, S, generator=g) > 0.3,
@@ -1431,12 +1434,12 @@ def fake_world(R=1, N=30, Hn=4, S=8, V=1, slots=(2,), seed=5):
                        "flow": torch.randn(R, Hr, N, 3, generator=g) * 0.01,
                        "flow_valid": torch.rand(R, Hr, N, generator=g) > 0.2,
                        "static": torch.rand(R, Hr, N, generator=g) > 0.5}}
-    return world, targets
+    return gaussians, targets
 
 
 def test_flow_and_static_terms_against_hand_computed_values():
-    world, targets = fake_world(R=2, slots=(1, 3))
-    fut, tgt, w = world["future"], targets["fut"], losses.LossWeights()
+    gaussians, targets = fake_gaussians(R=2, slots=(1, 3))
+    fut, tgt, w = gaussians["future"], targets["fut"], losses.LossWeights()
     motion = fut["motion"][:, [1, 3]]                                    # (R, Hr, N, 3) m * delta_mu
     tgt["flow"] = motion.clone()
     assert float(losses.future_loss(fut, tgt, w)[1]["flow"]) == 0        # m * delta_mu equals the exact flow
@@ -1463,35 +1466,35 @@ def test_flow_and_static_terms_against_hand_computed_values():
 def test_current_loss_renders_each_view_of_the_shared_world():
     """A perfect target gives zero L1 and depth error; two views render the same world from their own cameras,
     and the invalid pixels of a target are never read."""
-    world, targets = fake_world(R=1, V=2)
+    gaussians, targets = fake_gaussians(R=1, V=2)
     tgt = targets["cur"]
     tgt["viewmat"] = tgt["viewmat"].clone()
     tgt["viewmat"][1, 0, 3] += 0.05                                      # the second view looks from elsewhere
     with torch.no_grad():
-        rgb, depth, alpha = losses.render(losses.per_view(world, 2), tgt)
+        rgb, depth, alpha = losses.render(losses.per_view(gaussians, 2), tgt)
     assert not torch.allclose(rgb[0], rgb[1])
     perfect = {**tgt, "rgb": rgb, "depth": depth, "valid": alpha > 0.5}
-    _, terms, _ = losses.current_loss(world, perfect, losses.LossWeights(ssim=0))
+    _, terms, _ = losses.current_loss(gaussians, perfect, losses.LossWeights(ssim=0))
     assert float(terms["rgb"]) < 1e-6 and float(terms["depth"]) < 1e-6 and float(terms["alpha"]) < 0.5
     perfect["depth"] = torch.where(perfect["valid"], perfect["depth"], 100.0)
-    assert float(losses.current_loss(world, perfect, losses.LossWeights())[1]["depth"]) < 1e-6
+    assert float(losses.current_loss(gaussians, perfect, losses.LossWeights())[1]["depth"]) < 1e-6
 
 
 def test_depth_map_term_supervises_every_views_decoded_depth():
     """bar D_t (eq:gaussian_attributes) is compared with the depth at each Gaussian's pixel, for every view,
     rendered or not: L1 in metres over the valid cells only, by hand."""
-    world, targets = fake_world(R=1, V=1)
-    world["depth"].requires_grad_(True)
+    gaussians, targets = fake_gaussians(R=1, V=1)
+    gaussians["depth"].requires_grad_(True)
     tgt, valid = targets["cur"], targets["cur"]["gauss_valid"]
-    tgt["gauss_depth"] = world["depth"].detach() + 0.03
-    _, terms, _ = losses.current_loss(world, tgt, losses.LossWeights())
+    tgt["gauss_depth"] = gaussians["depth"].detach() + 0.03
+    _, terms, _ = losses.current_loss(gaussians, tgt, losses.LossWeights())
     assert abs(terms["depth_map"].item() - 0.03) < 1e-6
     tgt["gauss_depth"][~valid] = 100.0                                   # no surface: never read
-    _, terms, _ = losses.current_loss(world, tgt, losses.LossWeights())
+    _, terms, _ = losses.current_loss(gaussians, tgt, losses.LossWeights())
     assert abs(terms["depth_map"].item() - 0.03) < 1e-6
     terms["depth_map"].backward()
-    assert bool((world["depth"].grad[:, 1][valid[:, 1]] != 0).all())   # the view not rendered is placed too
-    assert bool((world["depth"].grad[~valid] == 0).all())
+    assert bool((gaussians["depth"].grad[:, 1][valid[:, 1]] != 0).all())  # the view not rendered is placed too
+    assert bool((gaussians["depth"].grad[~valid] == 0).all())
 
 
 def decoder_and_inputs():
@@ -1536,8 +1539,8 @@ def test_total_loss_weights_every_term_of_the_joint_objective():
     """eq:joint_objective: L = L_act + lambda_cur L_cur + lambda_fut L_fut; L_cur (eq:current_objective) has RGB,
     depth, alpha and the scale regulariser, L_fut (eq:future_objective) RGB, depth, flow and static consistency,
     no alpha; each weight multiplies its own term."""
-    world, targets = fake_world()
-    out = {"v": torch.zeros(1, 8, 4), "u": torch.ones(1, 8, 4), "world": world}
+    gaussians, targets = fake_gaussians()
+    out = {"v": torch.zeros(1, 8, 4), "u": torch.ones(1, 8, 4), "gaussians": gaussians}
     w = losses.LossWeights(cur=0.5, fut=2.0, rgb=1.5, depth=0.7, alpha=0.3, reg=0.2, flow=4.0, stat=3.0)
     loss, t = losses.total_loss(out, targets, w)
     assert set(t) == {"act", "cur_rgb", "cur_depth", "cur_depth_map", "cur_alpha", "cur_reg", "fut_rgb", "fut_depth",
@@ -1551,7 +1554,7 @@ def test_total_loss_weights_every_term_of_the_joint_objective():
 
 
 def test_total_loss_without_head_and_nonfinite_loss_is_loud():
-    out = {"v": torch.zeros(2, 8, 4), "u": torch.ones(2, 8, 4), "world": None}
+    out = {"v": torch.zeros(2, 8, 4), "u": torch.ones(2, 8, 4), "gaussians": None}
     loss, terms = losses.total_loss(out, {}, losses.LossWeights())
     assert float(loss) == 1.0 and set(terms) == {"act"}
     out["v"] = torch.full((2, 8, 4), float("nan"))
@@ -1903,14 +1906,14 @@ def test_decoded_world_exports_as_inria_ply_that_round_trips(tmp_path):
     cfg = tiny_cfg("full")
     policy, batch = make_policy(cfg), make_batch(cfg, B=1)
     with torch.no_grad():
-        world = policy.decode_world(policy.encode(batch), batch, torch.arange(1))
-    paths = evaluate.export_world(world, cfg, batch["viewmat"][0, 0], str(tmp_path))
+        gaussians = policy.decode_world(policy.encode(batch), batch, torch.arange(1))
+    paths = evaluate.export_world(gaussians, cfg, batch["viewmat"][0, 0], str(tmp_path))
     assert [os.path.basename(p) for p in paths] == ["world_current.ply"] + [f"world_t+{h}.ply" for h in cfg.horizons]
     inria = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
              "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]                # INRIA's save_ply at SH degree 0
     eye = splat.camera_centers(batch["viewmat"][:, 0])
-    for path, g in zip(paths, [world] + [{k: world["future"][k][:, s] for k in losses.GAUSS}
-                                         for s in range(len(cfg.horizons))]):
+    for path, g in zip(paths, [gaussians] + [{k: gaussians["future"][k][:, s] for k in losses.GAUSS}
+                                             for s in range(len(cfg.horizons))]):
         names, data = read_ply(path)
         col = {n: torch.from_numpy(data[:, i].copy()).double() for i, n in enumerate(names)}
         assert names == inria and data.shape[0] == g["means"].shape[1]
@@ -2378,18 +2381,18 @@ class TrueWorldPolicy:
         sh = np.zeros((*depth.shape, 4, 3), np.float32)
         sh[..., 0, :] = 0.0 if self.wrong else (src(ep["rgb"], ts) / 255.0 - 0.5) / splat.SH_C0
         flat = lambda x: torch.from_numpy(np.ascontiguousarray(x, np.float32)).flatten(1, 3)  # noqa: E731
-        world = {"means": flat(means), "quats": flat(np.broadcast_to([1.0, 0, 0, 0], (*depth.shape, 4))),
-                 "scales": flat(np.repeat((0.6 * depth * s / focal)[..., None], 3, -1)),
-                 "opacities": flat(np.where(src(ep["valid"], ts), 0.99, 0.0)), "sh": flat(sh)}
+        gaussians = {"means": flat(means), "quats": flat(np.broadcast_to([1.0, 0, 0, 0], (*depth.shape, 4))),
+                     "scales": flat(np.repeat((0.6 * depth * s / focal)[..., None], 3, -1)),
+                     "opacities": flat(np.where(src(ep["valid"], ts), 0.99, 0.0)), "sh": flat(sh)}
         future = {k: [] for k in (*losses.GAUSS, "motion")}
         for h in cfg.horizons:
             th = np.minimum(ts + h, len(ep["state"]) - 1)
             flow = losses.gaussian_flow(ep, ts, th, s)[0].numpy()
             for k in losses.GAUSS:
-                future[k].append(world[k] + flat(flow) if k == "means" else world[k])
+                future[k].append(gaussians[k] + flat(flow) if k == "means" else gaussians[k])
             future["motion"].append(flat(flow))
-        world["future"] = {k: torch.stack(v, 1) for k, v in future.items()}  # (n, Hn, N, ...)
-        return world
+        gaussians["future"] = {k: torch.stack(v, 1) for k, v in future.items()}  # (n, Hn, N, ...)
+        return gaussians
 
 
 def test_world_metrics_tell_the_true_world_from_a_wrong_one(tmp_path):
