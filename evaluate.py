@@ -298,29 +298,24 @@ def share(k, n):
 def draw_chart(path, cell, variants, shifts):
     """A bar chart PNG (OpenCV) of each label's mean success per condition, with its 95% Wilson interval."""
     import cv2
-    bar, gap, h = 20, 24, 200
-    img = np.full((h + 70, 40 + len(shifts) * (len(variants) * bar + gap), 3), 255, np.uint8)
+    bar, gap, h, left, top = 20, 24, 200, 56, 10
+    yt, w = nice_ticks(0, 100), len(shifts) * (len(variants) * bar + gap)
+    img = np.full((h + 50, left + w + 12, 3), 255, np.uint8)
 
     def y(p):                                                            # success -> pixel row
-        return int(h + 10 - h * p)
+        return int(round(top + h - h * p))
+    y_axis(img, [p / 100 for p in yt], [f"{p:g}" for p in yt], y, left, left + w, "success (%)")
     for i, s in enumerate(shifts):
-        x0 = 40 + i * (len(variants) * bar + gap)
+        x0 = left + i * (len(variants) * bar + gap)
         for j, v in enumerate(variants):
             mean, lo, hi = cell[v, s][:3]
-            x = x0 + j * bar
-            cv2.rectangle(img, (x, y(mean)), (x + bar - 2, h + 10), COLOURS[j % len(COLOURS)], -1)
-            mid = x + bar // 2 - 1                                       # the Wilson interval, whiskers
-            cv2.line(img, (mid, y(lo)), (mid, y(hi)), (0, 0, 0), 1)
+            x, mid = x0 + j * bar, x0 + j * bar + bar // 2 - 1
+            cv2.rectangle(img, (x, y(mean)), (x + bar - 2, top + h), COLOURS[j % len(COLOURS)], -1)
+            cv2.line(img, (mid, y(lo)), (mid, y(hi)), (0, 0, 0), 1)     # the Wilson interval, whiskers
             for p in (lo, hi):
                 cv2.line(img, (mid - 3, y(p)), (mid + 3, y(p)), (0, 0, 0), 1)
-        cv2.putText(img, s, (x0, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
-    x = 40
-    for j, v in enumerate(variants):                                     # legend, one label after the other
-        cv2.putText(img, v, (x, h + 55), cv2.FONT_HERSHEY_SIMPLEX, 0.45, COLOURS[j % len(COLOURS)], 1)
-        x += cv2.getTextSize(v, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 30
-    for p in (0, 0.5, 1):
-        cv2.putText(img, f"{int(100 * p)}", (4, y(p) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
-    write_png(path, img)
+        text(img, s, x0, h + 28, 0.3)
+    write_png(path, legend(img, variants, left + w + 12, top)[0])
 
 
 def curves(reports, chart=None):
@@ -360,7 +355,7 @@ def curves(reports, chart=None):
                                                               sign=True)})
     lines = [markdown(points), "", markdown(summary)]
     series = [(v, np.mean(list(success[v].values()), 0), se(list(success[v].values()))) for v in variants]
-    img = draw_curves(xs, series, f"{shift} strength", "success")
+    img, _ = draw_curves(xs, series, f"{shift} strength", "success")
     if chart:
         write_png(chart, img)
     if world:
@@ -389,7 +384,7 @@ def world_table(world):
     ratio = {m: np.array(v) / np.array(v)[:, :1] for m, v in value.items()}
     series = [(m, r.mean(0), se(r)) for m, r in ratio.items()]
     return ["", markdown(rows)], draw_curves(np.array(strengths), series, f"{world[0]['sweep']} strength",
-                              "world error / its standard value", top=None)
+                              "error / its standard value", top=None)[0]
 
 
 def s50(xs, y):
@@ -427,35 +422,78 @@ def mean_se(values, scale=100, sign=False):
 
 
 def draw_curves(xs, series, xlabel, ylabel, top=1.0):
-    """A line chart (OpenCV, BGR image): each series' mean against xs with a +-1 standard error band. series:
-    [(label, mean, se)]; top: the y axis's top (None: the data's)."""
+    """A line chart (OpenCV, BGR image): each series' mean against xs, a dot at each point, with a +-1 standard
+    error band. series: [(label, mean, se)]; top: the y axis's top (None: the data's, up to a tick). Returns the
+    image and the boxes (x0, y0, x1, y1) of the plot (with its dots' margin) and of each label: nothing else is
+    drawn in colour."""
     import cv2
-    w, h, left, bottom = 420, 240, 50, 50
-    top = top or float(max((m + e).max() for _, m, e in series)) * 1.1
-    img = np.full((h + bottom + 20, w + left + 20, 3), 255, np.uint8)
+    w, h, left, y0 = 420, 240, 56, 10
+    xt, yt = nice_ticks(xs[0], xs[-1], 6), nice_ticks(0, top or float(max((m + e).max() for _, m, e in series)))
+    img = np.full((h + 70, left + w + 12, 3), 255, np.uint8)
 
     def px(x):                                                           # data -> pixel column, row
-        return int(left + w * (x - xs[0]) / (xs[-1] - xs[0]))
+        return int(round(left + w * (x - xt[0]) / (xt[-1] - xt[0])))
 
     def py(y):
-        return int(10 + h - h * y / top)
-    cv2.rectangle(img, (left, 10), (left + w, 10 + h), (0, 0, 0), 1)
+        return int(round(y0 + h - h * min(max(y, 0), yt[-1]) / yt[-1]))  # clipped to the plot
+    y_axis(img, yt, [f"{y:g}" for y in yt], py, left, left + w, ylabel)
+    for x in xt:
+        text(img, f"{x:g}", px(x), y0 + h + 16, align=0.5)
+    text(img, xlabel, left + w // 2, y0 + h + 40, 0.45, align=0.5)
     for j, (label, mean, err) in enumerate(series):
-        c = COLOURS[j % len(COLOURS)]
+        c, points = COLOURS[j % len(COLOURS)], np.array([[px(x), py(y)] for x, y in zip(xs, mean)], np.int32)
         band = np.array([[px(x), py(y)] for x, y in zip(xs, mean + err)]
                         + [[px(x), py(y)] for x, y in zip(xs[::-1], (mean - err)[::-1])], np.int32)
         layer = img.copy()
         cv2.fillPoly(layer, [band], tuple(int(0.35 * v + 0.65 * 255) for v in c))
         img = np.minimum(img, layer)
-        cv2.polylines(img, [np.array([[px(x), py(y)] for x, y in zip(xs, mean)], np.int32)], False, c, 2)
-        cv2.putText(img, label, (left + 10, 28 + 18 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1)
-    for x in xs:
-        cv2.putText(img, f"{x:g}", (px(x) - 8, h + 28), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
-    for y in np.linspace(0, top, 5):
-        cv2.putText(img, f"{y:.2g}", (4, py(y) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
-    cv2.putText(img, xlabel, (left + w // 2 - 40, h + 48), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    cv2.putText(img, ylabel, (left, h + 64), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (90, 90, 90), 1)
-    return img
+        cv2.polylines(img, [points], False, c, 2)
+        for p in points:
+            cv2.circle(img, (int(p[0]), int(p[1])), 3, c, -1)
+    img, boxes = legend(img, [s[0] for s in series], left + w + 12, y0)
+    return img, [(left - 3, y0 - 3, left + w + 3, y0 + h + 3), *boxes]
+
+
+def nice_ticks(lo, hi, n=5):
+    """Ticks at a round step, 1, 2 or 5 times a power of ten (about n steps), from lo down to a tick to hi up to one."""
+    unit = 10 ** math.floor(math.log10((hi - lo) / n))
+    step = next(m * unit for m in (1, 2, 5, 10) if m * unit >= (hi - lo) / n * (1 - 1e-9))
+    return [round(k * step, 10) for k in range(math.floor(lo / step + 1e-9), math.ceil(hi / step - 1e-9) + 1)]
+
+
+def text(img, s, x, y, scale=0.35, colour=(0, 0, 0), align=0.0):
+    """s drawn on the baseline y, from column x (align 0.5: centred on x, 1: ending at x)."""
+    import cv2
+    w = cv2.getTextSize(s, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]
+    cv2.putText(img, s, (x - int(w * align), y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1)
+
+
+def y_axis(img, ticks, labels, py, x0, x1, title):
+    """The plot's frame from column x0 to x1, at each y tick a light grid line and its label right-aligned left of
+    x0, and the axis's title beside them, reading upwards."""
+    import cv2
+    for y, label in zip(ticks, labels):
+        cv2.line(img, (x0, py(y)), (x1, py(y)), (225, 225, 225), 1)
+        text(img, label, x0 - 6, py(y) + 4, align=1)
+    cv2.rectangle(img, (x0, py(ticks[-1])), (x1, py(ticks[0])), (0, 0, 0), 1)
+    patch = np.full((16, len(img), 3), 255, np.uint8)                    # the title across, then turned upwards
+    text(patch, title, len(img) - 1 - (py(ticks[0]) + py(ticks[-1])) // 2, 12, 0.45, align=0.5)
+    img[:, 4:20] = np.minimum(img[:, 4:20], np.rot90(patch))
+
+
+def legend(img, labels, x, y):
+    """The image widened to hold the labels in their series' colours, one under the other from (x, y), each after a
+    short line of its colour; returns it and their boxes (x0, y0, x1, y1), which never meet."""
+    import cv2
+    boxes = []
+    for j, label in enumerate(labels):
+        top, c = y + 22 * j, COLOURS[j % len(COLOURS)]
+        (w, h), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        img = np.hstack([img, np.full((len(img), max(0, x + 30 + w - img.shape[1]), 3), 255, np.uint8)])
+        cv2.line(img, (x, top + h // 2), (x + 16, top + h // 2), c, 2)
+        text(img, label, x + 22, top + h, 0.45, c)
+        boxes.append((x - 2, top, x + 22 + w, top + h + base))             # - 2: the line's width
+    return img, boxes
 
 
 def world_figure(policy, out_dir, seed=VAL_SEED, t=20):

@@ -2273,6 +2273,22 @@ def test_s50_interpolates_where_success_first_halves():
     assert math.isnan(evaluate.s50(xs, np.zeros(4)))                     # no standard success: undefined
 
 
+def test_two_nearly_equal_curves_keep_their_labels_apart_and_off_the_lines():
+    """The chart's labels never meet each other or the plot, and every pixel of a series' colour (its line, its dots)
+    lies in the plot or in its own label; ticks fall on 1-2-5 steps, also for a data-scaled axis."""
+    xs, mean = np.array([0, 1, 1.25, 1.5, 2, 3.0]), np.linspace(0.9, 0.3, 6)
+    img, boxes = evaluate.draw_curves(xs, [("full", mean, mean * 0 + 0.02), ("pi05", mean + 0.004, mean * 0 + 0.02)],
+                                      "camera strength", "success")
+    meet = lambda a, b: a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]  # noqa: E731
+    assert len(boxes) == 3 and not any(meet(a, b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+    for j, box in enumerate(boxes[1:]):
+        rows, cols = np.nonzero((img == evaluate.COLOURS[j]).all(-1))
+        assert len(rows) > 20 and all(any(b[0] <= c <= b[2] and b[1] <= r <= b[3] for b in (boxes[0], box))
+                                      for r, c in zip(rows, cols))
+    assert evaluate.nice_ticks(0, 1) == [0, 0.2, 0.4, 0.6, 0.8, 1] and evaluate.nice_ticks(0, 3, 6)[1] == 0.5
+    assert evaluate.nice_ticks(0, 21.3) == [0, 5, 10, 15, 20, 25] and evaluate.nice_ticks(0, 4, 6) == [0, 1, 2, 3, 4]
+
+
 def test_a_sweep_runs_each_strength_on_the_same_episodes_and_its_curves_pair_by_seed(tiny_run, tmp_path,
                                                                                       short_episodes, capsys):
     _, out = tiny_run
