@@ -44,6 +44,7 @@ EXEC_STEPS = 2  # actions run per chunk: on validation seeds (benchmark v1) as g
 # the policy calls; longer open-loop runs did worse
 
 
+# ---------------------------------------- part 1: running a policy (conditions, sweep, world figure, probes, latency)
 def wilson(successes, n, z=1.96):
     """95% Wilson score interval of a success rate."""
     if n == 0:
@@ -82,9 +83,8 @@ class Episode:
 
 
 def run_condition(envs, policy, shift, episodes, seed, strengths, exec_steps, videos=0, progress=None):
-    """Every episode of one condition, up to len(envs) at a time: one batched policy call per chunk for all live
-    episodes (policy None: the scripted expert, one action per call); episode i has seed seed + i and strength
-    strengths[i % len(strengths)]. Returns the Episodes in order."""
+    """Every episode of one condition, len(envs) at a time, one batched policy call per chunk (policy None: the
+    expert, one action a call); episode i: seed seed + i, strength strengths[i % len(strengths)]. In order."""
     queue, live, done = list(range(episodes)), [], []
     device = next(policy.parameters()).device if policy is not None else "cpu"
     while queue or live:
@@ -95,8 +95,7 @@ def run_condition(envs, policy, shift, episodes, seed, strengths, exec_steps, vi
         if policy is None:
             chunks = [[ep.env.expert_action()] for ep in live]
         else:
-            cfg = policy.cfg
-            noise = torch.stack([torch.randn(cfg.chunk, cfg.action_dim, generator=ep.noise) for ep in live])
+            noise = torch.stack([torch.randn(policy.cfg.chunk, policy.cfg.action_dim, generator=e.noise) for e in live])
             chunks = policy.sample_actions(obs_to_batch([ep.obs for ep in live], device), noise.to(device))
             chunks = chunks.cpu().numpy()[:, :exec_steps]                # (B, exec_steps, 4)
         for ep, chunk in zip(list(live), chunks):                        # only the chunk's last obs is read
@@ -111,27 +110,21 @@ def run_condition(envs, policy, shift, episodes, seed, strengths, exec_steps, vi
 def evaluate(policy, shifts, episodes, seed, levels, exec_steps, out_dir, videos=3, batch=50, progress=True,
              meta=None, tasks=1):
     """Run `episodes` episodes per shift over `levels` (integer strengths), `batch` at a time, in a scene of `tasks`
-    tasks (as the policy was trained); returns the report dict (also written as JSON, with videos). policy None:
-    the scripted expert."""
+    tasks (as the policy was trained; policy None: the expert); returns the report (also written, with videos)."""
     conditions = [(shift, [0] if shift == "standard" else list(levels)) for shift in shifts]
     records = run_conditions(policy, conditions, episodes, seed, exec_steps, out_dir, videos, batch, progress, tasks)
-    report = {**(meta or {}), "episodes": records, "rates": rates(records, shifts), "levels": list(levels),
-              "exec_steps": exec_steps, "tasks": tasks}
-    write_json(os.path.join(out_dir, "report.json"), report)
-    return report
+    return write_json(os.path.join(out_dir, "report.json"), {**(meta or {}), "episodes": records, "rates": rates(
+        records, shifts), "levels": list(levels), "exec_steps": exec_steps, "tasks": tasks})
 
 
 def sweep(policy, shift, strengths, episodes, seed, exec_steps, out_dir, videos=0, batch=50, meta=None, tasks=1):
-    """The robustness curve: `episodes` episodes at each strength of `shift`, the same seeds (seed, seed + 1, ...)
-    at every strength, strength 0 being the standard condition. Returns the report (also written as JSON): every
-    episode with its strength, and "rates" per strength."""
+    """The robustness curve: `episodes` episodes at each strength of `shift` (0: standard), the same seeds at every
+    strength. Returns the report (also written as JSON): every episode with its strength, "rates" per strength."""
     conditions = [("standard" if s == 0 else shift, [s]) for s in strengths]
     records = run_conditions(policy, conditions, episodes, seed, exec_steps, out_dir, videos, batch, True, tasks)
     by = {f"{s:g}": summary([r for r in records if r["strength"] == s]) for s in strengths}
-    report = {**(meta or {}), "sweep": shift, "strengths": list(strengths), "episodes": records, "rates": by,
-              "exec_steps": exec_steps, "tasks": tasks}
-    write_json(os.path.join(out_dir, "report.json"), report)
-    return report
+    return write_json(os.path.join(out_dir, "report.json"), {**(meta or {}), "sweep": shift, "strengths": list(
+        strengths), "episodes": records, "rates": by, "exec_steps": exec_steps, "tasks": tasks})
 
 
 def run_conditions(policy, conditions, episodes, seed, exec_steps, out_dir, videos, batch, progress, tasks):
@@ -186,6 +179,263 @@ def summary(records):
             "outcomes": {o: sum(r["outcome"] == o for r in records) for o in sim.OUTCOMES}}
 
 
+def world_figure(policy, out_dir, seed=VAL_SEED, t=20):
+    """The paper's qualitative figure (policy with a head): ground truth, Current Reconstruction and Future Prediction,
+    RGB and depth, both views, at step t of an expert episode of a validation seed, as out_dir/world.png, the
+    frame's decoded Gaussians beside it as .ply (export_world). Returns the PNG's path."""
+    if policy.head is None:
+        raise ValueError(f"variant {policy.cfg.variant!r} has no World Representation Head to visualise")
+    cfg, env = policy.cfg, sim.PickPlaceEnv(image_size=policy.cfg.image_size)
+    frames = [env.reset(seed=seed)[0]]
+    while len(frames) <= t + max(cfg.horizons):
+        frames.append(env.step(env.expert_action())[0])
+    batch = obs_to_batch([frames[t]], "cpu")
+    policy = policy.eval()
+    with torch.no_grad():
+        gaussians = policy.decode_world(policy.encode(batch), batch, torch.arange(1))
+        columns = [("ground truth t", frames[t]), ("current recon.", losses.render(
+            losses.per_view(gaussians, cfg.n_views), seen_from(frames[t])))]
+        if cfg.has_future:
+            slot, h = len(cfg.horizons) - 1, cfg.horizons[-1]
+            future = {k: gaussians["future"][k][:, slot] for k in losses.GAUSS}
+            columns += [(f"ground truth t+{h}", frames[t + h]), (f"future pred. t+{h}", losses.render(
+                losses.per_view(future, cfg.n_views), seen_from(frames[t + h])))]
+    os.makedirs(out_dir, exist_ok=True)
+    export_world(gaussians, cfg, batch["viewmat"][0, 0], out_dir)
+    path = os.path.join(out_dir, "world.png")
+    gt = frames[t]["depth"][frames[t]["valid"]]                         # the depth colours' range
+    write_png(path, np.concatenate([figure_column(n, im, float(gt.min()), float(gt.max())) for n, im in columns], 1))
+    return path
+
+
+def seen_from(obs):
+    """Cameras and images (for the size) as losses.render takes them: obs "rgb" (V,H,W,3) uint8, "K", "viewmat"."""
+    return {"rgb": torch.from_numpy(obs["rgb"]).permute(0, 3, 1, 2).float() / 255, "K": torch.from_numpy(obs["K"]),
+            "viewmat": torch.from_numpy(obs["viewmat"])}
+
+
+def figure_column(name, im, lo, hi):
+    """One labelled column of the figure per view, RGB over depth (viridis from lo to hi metres, black where
+    invalid); im: an observation (the ground truth) or a render (rgb, depth, alpha)."""
+    import cv2
+    if isinstance(im, dict):
+        rgb, depth, valid = im["rgb"], im["depth"], im["valid"]
+    else:
+        rgb = (im[0].permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).astype(np.uint8)
+        depth, valid = im[1][:, 0].numpy(), im[2][:, 0].numpy() > 0.5
+    rows = []
+    for v in range(len(rgb)):
+        d = ((depth[v] - lo) / max(hi - lo, 1e-6)).clip(0, 1)
+        dimg = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+        dimg[~valid[v]] = 0
+        rows += [np.ascontiguousarray(rgb[v][..., ::-1]), dimg]
+    col = cv2.resize(np.concatenate(rows, 0), None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+    label = np.full((24, col.shape[1], 3), 255, np.uint8)
+    cv2.putText(label, name, (4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    return np.concatenate([label, col], 0)
+
+
+def export_world(gaussians, cfg, viewmat, out_dir):
+    """The decoded worlds of one frame as INRIA .ply files (splat.write_ply), world_current.ply and world_t+<h>.ply
+    per horizon h, colours the degree-1 SH seen from the figure's camera (viewmat (4,4)). Returns the paths."""
+    worlds = [("current", {k: gaussians[k][0] for k in losses.GAUSS})]
+    if cfg.has_future:
+        worlds += [(f"t+{h}", {k: gaussians["future"][k][0, s] for k in losses.GAUSS})
+                   for s, h in enumerate(cfg.horizons)]
+    paths, eye = [], splat.camera_centers(viewmat[None])
+    for name, g in worlds:
+        colors = splat.sh_to_color(g["sh"][None], g["means"][None], eye)[0]  # (N, 3)
+        paths.append(os.path.join(out_dir, f"world_{name}.ply"))
+        splat.write_ply(paths[-1], g["means"], g["quats"], g["scales"], g["opacities"], colors)
+    return paths
+
+
+def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, shift="standard", strength=1, data_dir=None):
+    """The decoded world measured on held-out frames: every `every`-th step of expert episodes of validation seeds
+    (fixed camera, or seen under `shift` at `strength`; cached in data_dir, default data/world_val[_<shift><s>]).
+    Each render, full size, both views, against the simulator's image: PSNR (dB) and depth L1 (cm) on object pixels
+    (gripper, cube, plates) and table pixels (the world body: table, floor); for residual futures the end-point
+    error (cm) of m * delta_mu against the exact 3D flow on moving Gaussians, beside no motion's. Rows of a table."""
+    cfg = policy.cfg
+    if policy.head is None:
+        raise ValueError(f"variant {cfg.variant!r} has no World Representation Head to measure")
+    data_dir = data_dir or "data/world_val" + ("" if shift == "standard" else f"_{shift}{strength:g}")
+    eps = sim.load_demos(sim.collect(episodes, seed=seed, out_dir=data_dir, image_size=cfg.image_size,
+                                     camera_jitter=False, verbose=False, shift=shift, strength=strength))
+    s, sums = cfg.image_size // cfg.field_size, {("current", "mse object"): [0.0, 0]}  # current first
+    policy = policy.eval()
+    for ep in eps:
+        T, ts = len(ep["state"]), np.arange(0, len(ep["state"]), every)
+        batch = obs_to_batch([{**{k: ep[k][t] for k in ("rgb", "state", "K", "viewmat")},
+                               "instruction": ep["instruction"]} for t in ts], "cpu")
+        with torch.no_grad():
+            gaussians = policy.decode_world(policy.encode(batch), batch, torch.arange(len(ts)))
+        renders = [("current", gaussians, ts)]
+        for slot, h in enumerate(cfg.horizons if cfg.has_future else ()):
+            ok = ts + h < T
+            renders.append((f"future t+{h}", {k: gaussians["future"][k][ok, slot] for k in losses.GAUSS}, ts[ok] + h))
+            if gaussians["future"]["motion"] is not None:                    # residual futures: flow per Gaussian
+                flow, static, supervised = losses.gaussian_flow(ep, ts[ok], ts[ok] + h, s)
+                moving = (supervised & ~static).reshape(len(flow), -1)
+                flow = flow.reshape(len(flow), -1, 3)                    # (n, N, 3) in the Gaussians' order
+                motion = gaussians["future"]["motion"][ok, slot]
+                _accumulate(sums, (f"future t+{h}", "flow"), (motion - flow).norm(dim=-1) * 100, moving)
+                _accumulate(sums, (f"future t+{h}", "no motion"), flow.norm(dim=-1) * 100, moving)
+        for name, gauss, at in [r for r in renders if len(r[2])]:       # some step t + h inside the episode
+            tgt = seen_from({k: ep[k][at].reshape(-1, *ep[k].shape[2:]) for k in ("rgb", "K", "viewmat")})
+            with torch.no_grad():
+                rgb, depth, _ = losses.render(losses.per_view(gauss, cfg.n_views), tgt)
+            seg = torch.from_numpy(ep["seg"][at]).flatten(0, 1)[:, None]  # (n*V, 1, H, W)
+            valid = torch.from_numpy(ep["valid"][at]).flatten(0, 1)[:, None]
+            err = ((rgb - tgt["rgb"]) ** 2).mean(1, keepdim=True)
+            derr = (depth - torch.from_numpy(ep["depth"][at]).flatten(0, 1)[:, None]).abs() * 100
+            for region, mask in (("object", valid & (seg > 0)), ("table", valid & (seg == 0))):
+                _accumulate(sums, (name, "mse " + region), err, mask)
+                _accumulate(sums, (name, "depth " + region), derr, mask)
+    rows = []
+    for name in dict.fromkeys(k[0] for k in sums):
+        row = {"render": name}
+        for region in ("object", "table"):
+            row[f"PSNR {region} (dB)"] = -10 * math.log10(max(_mean(sums, (name, "mse " + region)), 1e-10))
+            row[f"depth L1 {region} (cm)"] = _mean(sums, (name, "depth " + region))
+        if (name, "flow") in sums:
+            row["flow EPE (cm)"] = _mean(sums, (name, "flow"))
+            row["no-motion EPE (cm)"] = _mean(sums, (name, "no motion"))
+        rows.append(row)
+    return rows
+
+
+def _accumulate(sums, key, x, mask):
+    """sums[key] += [sum of x over mask, pixels in mask]."""
+    entry = sums.setdefault(key, [0.0, 0])
+    entry[0] += float((x * mask).sum())
+    entry[1] += int(mask.expand_as(x).sum())
+
+
+def _mean(sums, key):
+    """The mean that _accumulate gathered under key (0 over no pixels)."""
+    return sums[key][0] / max(sums[key][1], 1)
+
+
+def feature_change(policy, shifts=("camera", "light", "background"), episodes=20, seed=VAL_SEED, tasks=1):
+    """How far a shift moves the policy, on the first frame of the same validation seeds (same layout and state),
+    levels 1-5 in turn: |f(shifted) - f(standard)| / |f(standard)| of the stem's and the backbone's outputs (image
+    and word tokens), and how far (cm) the first action chunk's gripper path moves (its actions' xyz, clipped as
+    sim.step clips them, summed; same flow noise), which camera, light and background should leave where it is.
+    Returns {shift: {measure: value}}, and under "flow noise" the path's change under a second noise draw alone."""
+    env, policy = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval()
+    device = next(policy.parameters()).device
+    gen = torch.Generator().manual_seed(seed)
+    noise = torch.randn(2, episodes, policy.cfg.chunk, policy.cfg.action_dim, generator=gen)  # (2, E, H_a, A)
+
+    def encode(shift):
+        obs = [env.reset(seed=seed + i, options={"shift": shift, "strength": LEVELS[i % len(LEVELS)]})[0]
+               for i in range(episodes)]
+        batch = obs_to_batch(obs, device)
+        with torch.no_grad():
+            return batch, policy.encode(batch)
+
+    def path(batch, prefix, draw=0):  # (E, 3) metres
+        actions = policy.sample_actions(batch, noise[draw].to(device), prefix=prefix)  # (E, H_a, A) raw units
+        return actions[:, :, :3].clamp(-sim.MAX_DELTA, sim.MAX_DELTA).sum(1)
+
+    batch0, p0 = encode("standard")
+    base = path(batch0, p0)
+
+    def rel(a, b):                                                       # mean |a - b| / |b| over the episodes
+        return float(((a - b).norm(dim=1) / b.norm(dim=1)).mean())
+
+    def cm(x):                                                           # mean distance from base, cm
+        return float((x - base).norm(dim=1).mean() * 100)
+    change = {}
+    for shift in shifts:
+        batch, p = encode(shift)
+        change[shift] = {"stem change": rel(p.img_feat.flatten(1), p0.img_feat.flatten(1)),
+                         "backbone change": rel(p.h_vl.flatten(1), p0.h_vl.flatten(1)),
+                         "path change (cm)": cm(path(batch, p))}
+    change["flow noise"] = {"path change (cm)": cm(path(batch0, p0, draw=1))}
+    return change
+
+
+def attention_shares(policy, conditions=(("standard", 1), ("camera", 1.5)), episodes=20, seed=VAL_SEED, tasks=1):
+    """What the expert reads: per layer, the share of its action tokens' attention mass on the prefix's image, word,
+    World State (Z^S) and World Prediction (Z^P) tokens and on its own suffix (state and action tokens), averaged
+    over heads, action tokens, the flow steps of one chunk and the first frames of `episodes` validation seeds, per
+    (shift, strength), recomputed from each layer's queries and keys as scaled_dot_product_attention forms them."""
+    env, policy, cfg = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval(), policy.cfg
+    device = next(policy.parameters()).device
+    ends = np.cumsum([0, *prefix_groups(cfg).values()])
+    groups = {g: slice(a, b) for g, a, b in zip(prefix_groups(cfg), ends[:-1], ends[1:])}
+    groups["suffix"] = slice(ends[-1], None)
+    rows = []
+    for shift, strength in conditions:
+        obs = [env.reset(seed=seed + i, options={"shift": shift, "strength": strength})[0] for i in range(episodes)]
+        batch, qkv = obs_to_batch(obs, device), []
+        hooks = [b.qkv.register_forward_hook(lambda m, i, out: qkv.append(out)) for b in policy.expert.layers]
+        with torch.no_grad():
+            prefix = policy.encode(batch)
+            noise = torch.randn(episodes, cfg.chunk, cfg.action_dim, generator=torch.Generator().manual_seed(seed))
+            policy.sample_actions(batch, noise.to(device), prefix=prefix)
+        for h in hooks:
+            h.remove()
+        mass = torch.zeros(cfg.n_layers, sum(prefix_groups(cfg).values()) + 1 + cfg.chunk)
+        for j, out in enumerate(qkv):                                    # flow step j // n_layers, layer j % n_layers
+            q, k, _ = out.unflatten(-1, (3, cfg.n_heads, -1)).permute(2, 0, 3, 1, 4)  # each (B, h, 1 + H_a, hd)
+            keys = torch.cat([prefix.kv[j % cfg.n_layers][0], k], 2)       # (B, h, Lp + 1 + H_a, hd)
+            keep = torch.cat([prefix.mask, torch.ones(episodes, k.shape[2], dtype=torch.bool, device=device)], 1)
+            logits = (q @ keys.transpose(-1, -2) / math.sqrt(q.shape[-1])).masked_fill(~keep[:, None, None], -math.inf)
+            mass[j % cfg.n_layers] += logits.softmax(-1)[:, :, 1:].mean((0, 1, 2)).cpu()  # the action tokens' queries
+        mass /= len(qkv) // cfg.n_layers
+        for layer in range(cfg.n_layers):
+            rows.append({"condition": f"{shift}" + (f" {strength:g}" if shift != "standard" else ""), "layer": layer,
+                         **{g: float(mass[layer, sl].sum()) for g, sl in groups.items()}})
+    return rows
+
+
+def chunk_latency(policies, obs, repeats=30):
+    """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm, for each policy;
+    the policies take turns, so that load from other processes hits them alike."""
+    device = next(policies[0].parameters()).device
+    batch = obs_to_batch([obs], device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)  # a CUDA call returns before it ends
+    times = [[] for _ in policies]
+    for i in range(3 + repeats):                                         # 3 warm-up rounds
+        for p, t in zip(policies, times):
+            sync()
+            t0 = time.perf_counter()
+            p.sample_actions(batch)
+            sync()
+            if i >= 3:
+                t.append(time.perf_counter() - t0)
+    return [float(np.median(t)) for t in times]
+
+
+def prefix_groups(cfg):
+    """The prefix's token groups in their order, and their sizes."""
+    tokens = cfg.has_world_tokens
+    return {"image": cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2, "words": cfg.max_text_len,
+            "Z^S": cfg.n_state_tokens * tokens, "Z^P": cfg.n_pred_tokens * tokens}
+
+
+def latency(policy, pi05_ckpt):
+    if os.path.exists(pi05_ckpt):
+        base, name = model.Policy.from_checkpoint(model.load_checkpoint(pi05_ckpt)).deploy(), f"pi05 ({pi05_ckpt})"
+    else:
+        base = model.Policy(model.ModelConfig(**{**policy.cfg.__dict__, "variant": "pi05"})).deploy()
+        name = "pi05 (same size, untrained)"
+    obs, _ = sim.PickPlaceEnv().reset(seed=EVAL_SEED)
+    rows = [(name, base), (f"{policy.cfg.variant} (deployed)", policy)]
+    for n in (256, 1024):  # dense prefixes standing in for GaussianDream's 1024 tokens; untrained, timing only
+        cfg = model.ModelConfig(**{**policy.cfg.__dict__, "n_state_tokens": n,
+                                   "field_size": max(math.isqrt(n), policy.cfg.field_size)})
+        rows.append((f"dense prefix, {n} + {cfg.n_pred_tokens} world tokens (untrained)", model.Policy(cfg).deploy()))
+    t = chunk_latency([p.to(next(policy.parameters()).device) for _, p in rows], obs)
+    print("| policy | prefix tokens | ms / action chunk | ratio |\n|---|---|---|---|")
+    for (n, p), ti in zip(rows, t):
+        print(f"| {n} | {sum(prefix_groups(p.cfg).values())} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
+
+
+# ---------------------------------------------------------------- part 2: tables and charts made from reports
 def print_table(report):
     """The report's table: per condition its success, interval, per-level success and outcome counts; with more
     than one task, then each task's success and wrong-target shares over all conditions."""
@@ -196,21 +446,18 @@ def print_table(report):
     print(markdown(rows))
     tasks = list(dict.fromkeys(tuple(e["task"]) for e in report["episodes"]))
     if len(tasks) > 1:                                                   # grounding: which task went wrong how
-        rows = []
-        for task in tasks:
-            mine = [e["outcome"] for e in report["episodes"] if tuple(e["task"]) == task]
-            rows.append({"task": " -> ".join(task), "episodes": len(mine),
-                         **{f"{o} %": 100 * mine.count(o) / len(mine) for o in sim.OUTCOMES}})
-        print(markdown(rows))
+        outcomes = {t: [e["outcome"] for e in report["episodes"] if tuple(e["task"]) == t] for t in tasks}
+        print(markdown([{"task": " -> ".join(t), "episodes": len(m), **{f"{o} %": 100 * m.count(o) / len(m)
+                                                                      for o in sim.OUTCOMES}}
+                        for t, m in outcomes.items()]))
 
 
 def compare(paths, chart=None):
-    """The main table from evaluation reports (JSON): success per condition for each run label (the variant and
-    its recipe changes, see train.run_label), mean over its seeds (reports), with a 95% Wilson interval over all
-    pooled episodes, and the last label minus the first paired by training seed (the seeds both have): mean +-
-    standard error over the pairs; with three labels or more, every later label minus the first, paired the same
-    way (the ablation table); then standard success per task and the wrong-object-or-plate rate, seeds pooled.
-    Writes a bar chart PNG with the Wilson intervals when `chart` is given. Returns the tables as markdown."""
+    """The main table from evaluation reports (JSON): success per condition for each run label (the variant and its
+    recipe changes, train.run_label), mean over its seeds, with a 95% Wilson interval over all pooled episodes, and
+    the last label minus the first paired by training seed (mean +- standard error over the seeds both have); with
+    three labels or more, every later label minus the first (the ablation table); then standard success per task
+    and the wrong-object-or-plate rate, seeds pooled. Writes the bar chart PNG if `chart`. Returns markdown."""
     reports = [read_report(p) for p in paths]
     if any("sweep" in r for r in reports):
         return curves(reports, chart)
@@ -300,11 +547,11 @@ def draw_chart(path, cell, variants, shifts):
     import cv2
     bar, gap, h, left, top = 20, 24, 200, 56, 10
     yt, w = nice_ticks(0, 100), len(shifts) * (len(variants) * bar + gap)
-    img = np.full((h + 50, left + w + 12, 3), 255, np.uint8)
+    img = np.full((h + 50, left + w + 1, 3), 255, np.uint8)
 
     def y(p):                                                            # success -> pixel row
         return int(round(top + h - h * p))
-    y_axis(img, [p / 100 for p in yt], [f"{p:g}" for p in yt], y, left, left + w, "success (%)")
+    img, _ = axes(img, yt, lambda p: y(p / 100), left, left + w, "success (%)", variants)
     for i, s in enumerate(shifts):
         x0 = left + i * (len(variants) * bar + gap)
         for j, v in enumerate(variants):
@@ -315,18 +562,17 @@ def draw_chart(path, cell, variants, shifts):
             for p in (lo, hi):
                 cv2.line(img, (mid - 3, y(p)), (mid + 3, y(p)), (0, 0, 0), 1)
         text(img, s, x0, h + 28, 0.3)
-    write_png(path, legend(img, variants, left + w + 12, top)[0])
+    write_png(path, img)
 
 
 def curves(reports, chart=None):
-    """Robustness curves from sweep reports (and, optionally, the decoded world along the same sweep, the
-    world_<shift>.json files of --visualize --sweep): per strength each label's mean success +- standard error over
-    its seeds and the last label minus the first, paired by seed; then per label s50, the strength at which success
-    first falls to half the label's own standard success (linear interpolation between the grid's points; the
-    largest strength when it never does), and the normalised area, the mean of success / standard success over
-    [0, largest strength] (trapezoids), each paired the same way. Writes the chart (and <chart>_world.png with the
-    world) when `chart` is given. Returns the tables as markdown."""
-    world = [r for r in reports if "rows" in r]
+    """Robustness curves from sweep reports (and, optionally, the decoded world along the sweep, the world_<shift>.json
+    files of --visualize --sweep): per strength each label's mean success +- standard error over its seeds and the
+    last label minus the first, paired by seed; then per label s50 (the strength at which success first falls to
+    half its standard success, interpolated linearly; the largest strength if it never does) and the normalised
+    area (the mean of success / standard success over [0, largest strength], trapezoids), paired the same way.
+    Writes the chart (and <chart>_world.png with the world) when `chart` is given. Returns the tables as markdown."""
+    world_reports = [r for r in reports if "rows" in r]
     reports = [r for r in reports if "rows" not in r]
     grid = {(r.get("sweep"), tuple(r.get("strengths", ()))) for r in reports}
     if len(grid) > 1 or None in {g[0] for g in grid}:
@@ -358,32 +604,32 @@ def curves(reports, chart=None):
     img, _ = draw_curves(xs, series, f"{shift} strength", "success")
     if chart:
         write_png(chart, img)
-    if world:
-        table, world_img = world_table(world)
+    if world_reports:
+        table, world_img = world_table(world_reports)
         lines += table
         if chart:                                                        # the world beside the success curve
             write_png(chart.replace(".png", "_world.png"), np.hstack([img, world_img]))
     return "\n".join(lines)
 
 
-def world_table(world):
+def world_table(reports):
     """The decoded world's errors against strength (world_<shift>.json files), mean +- standard error over seeds:
     markdown lines, and their chart (each error / its standard value)."""
-    strengths = sorted({r["strength"] for w in world for r in w["rows"]})
+    strengths = sorted({r["strength"] for w in reports for r in w["rows"]})
     pick = {"object depth L1 (cm)": ("current", "depth L1 object (cm)"),
             "table depth L1 (cm)": ("current", "depth L1 table (cm)"),
             "flow EPE t+2 / no motion's": ("future t+2", None)}
     value = {m: [] for m in pick}
-    for w in world:
+    for w in reports:
         for m, (render, key) in pick.items():
             rows = {r["strength"]: r for r in w["rows"] if r["render"] == render}
             value[m].append([rows[x][key] if key else rows[x]["flow EPE (cm)"] / rows[x]["no-motion EPE (cm)"]
                              for x in strengths])
-    rows = [{f"{world[0]['sweep']} strength ({len(world)} seeds)": f"{x:g}",
+    rows = [{f"{reports[0]['sweep']} strength ({len(reports)} seeds)": f"{x:g}",
              **{m: mean_se([s[i] for s in value[m]], 1) for m in pick}} for i, x in enumerate(strengths)]
     ratio = {m: np.array(v) / np.array(v)[:, :1] for m, v in value.items()}
     series = [(m, r.mean(0), se(r)) for m, r in ratio.items()]
-    return ["", markdown(rows)], draw_curves(np.array(strengths), series, f"{world[0]['sweep']} strength",
+    return ["", markdown(rows)], draw_curves(np.array(strengths), series, f"{reports[0]['sweep']} strength",
                               "error / its standard value", top=None)[0]
 
 
@@ -411,8 +657,8 @@ def se(rows):
 
 
 def mean_se(values, scale=100, sign=False):
-    """"mean +- standard error" of values ("-" for none) times scale (100: fractions as points, 1 decimal; else 2);
-    sign: with its sign, as a paired difference."""
+    """"mean +- standard error" of values ("-" for none) times scale (100: fractions as points, 1 decimal; else 2),
+    with its sign if sign (a paired difference)."""
     v = np.asarray(values, float) * scale
     if not len(v):
         return "-"
@@ -422,35 +668,32 @@ def mean_se(values, scale=100, sign=False):
 
 
 def draw_curves(xs, series, xlabel, ylabel, top=1.0):
-    """A line chart (OpenCV, BGR image): each series' mean against xs, a dot at each point, with a +-1 standard
-    error band. series: [(label, mean, se)]; top: the y axis's top (None: the data's, up to a tick). Returns the
-    image and the boxes (x0, y0, x1, y1) of the plot (with its dots' margin) and of each label: nothing else is
-    drawn in colour."""
+    """A line chart (OpenCV, BGR): each series' mean against xs, a dot at each point, a +-1 standard error band.
+    series: [(label, mean, se)]; top: the y axis's top (None: the data's, up to a tick). Returns the image and the
+    boxes (x0, y0, x1, y1) of the plot (with its dots' margin) and of each label, all that is drawn in colour."""
     import cv2
     w, h, left, y0 = 420, 240, 56, 10
     xt, yt = nice_ticks(xs[0], xs[-1], 6), nice_ticks(0, top or float(max((m + e).max() for _, m, e in series)))
-    img = np.full((h + 70, left + w + 12, 3), 255, np.uint8)
+    img = np.full((h + 70, left + w + 4, 3), 255, np.uint8)
 
     def px(x):                                                           # data -> pixel column, row
         return int(round(left + w * (x - xt[0]) / (xt[-1] - xt[0])))
 
     def py(y):
         return int(round(y0 + h - h * min(max(y, 0), yt[-1]) / yt[-1]))  # clipped to the plot
-    y_axis(img, yt, [f"{y:g}" for y in yt], py, left, left + w, ylabel)
+    img, boxes = axes(img, yt, py, left, left + w, ylabel, [s[0] for s in series])
     for x in xt:
         text(img, f"{x:g}", px(x), y0 + h + 16, align=0.5)
     text(img, xlabel, left + w // 2, y0 + h + 40, 0.45, align=0.5)
-    for j, (label, mean, err) in enumerate(series):
+    for j, (_, mean, err) in enumerate(series):
         c, points = COLOURS[j % len(COLOURS)], np.array([[px(x), py(y)] for x, y in zip(xs, mean)], np.int32)
-        band = np.array([[px(x), py(y)] for x, y in zip(xs, mean + err)]
-                        + [[px(x), py(y)] for x, y in zip(xs[::-1], (mean - err)[::-1])], np.int32)
+        band = np.array([[px(x), py(y)] for x, y in [*zip(xs, mean + err), *zip(xs[::-1], (mean - err)[::-1])]])
         layer = img.copy()
-        cv2.fillPoly(layer, [band], tuple(int(0.35 * v + 0.65 * 255) for v in c))
+        cv2.fillPoly(layer, [band.astype(np.int32)], tuple(int(0.35 * v + 0.65 * 255) for v in c))
         img = np.minimum(img, layer)
         cv2.polylines(img, [points], False, c, 2)
         for p in points:
             cv2.circle(img, (int(p[0]), int(p[1])), 3, c, -1)
-    img, boxes = legend(img, [s[0] for s in series], left + w + 12, y0)
     return img, [(left - 3, y0 - 3, left + w + 3, y0 + h + 3), *boxes]
 
 
@@ -462,324 +705,36 @@ def nice_ticks(lo, hi, n=5):
 
 
 def text(img, s, x, y, scale=0.35, colour=(0, 0, 0), align=0.0):
-    """s drawn on the baseline y, from column x (align 0.5: centred on x, 1: ending at x)."""
+    """s on the baseline y from column x (align 0.5: centred on x, 1: ending at x)."""
     import cv2
     w = cv2.getTextSize(s, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]
     cv2.putText(img, s, (x - int(w * align), y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1)
 
 
-def y_axis(img, ticks, labels, py, x0, x1, title):
-    """The plot's frame from column x0 to x1, at each y tick a light grid line and its label right-aligned left of
-    x0, and the axis's title beside them, reading upwards."""
+def axes(img, ticks, py, x0, x1, title, labels):
+    """The frame (columns x0..x1), a grid line and value at each y tick, the y title upwards beside them; widening the
+    image, the legend right of it, each label after a line of its colour. Returns it and the labels' boxes."""
     import cv2
-    for y, label in zip(ticks, labels):
+    for y in ticks:
         cv2.line(img, (x0, py(y)), (x1, py(y)), (225, 225, 225), 1)
-        text(img, label, x0 - 6, py(y) + 4, align=1)
+        text(img, f"{y:g}", x0 - 6, py(y) + 4, align=1)
     cv2.rectangle(img, (x0, py(ticks[-1])), (x1, py(ticks[0])), (0, 0, 0), 1)
     patch = np.full((16, len(img), 3), 255, np.uint8)                    # the title across, then turned upwards
     text(patch, title, len(img) - 1 - (py(ticks[0]) + py(ticks[-1])) // 2, 12, 0.45, align=0.5)
     img[:, 4:20] = np.minimum(img[:, 4:20], np.rot90(patch))
-
-
-def legend(img, labels, x, y):
-    """The image widened to hold the labels in their series' colours, one under the other from (x, y), each after a
-    short line of its colour; returns it and their boxes (x0, y0, x1, y1), which never meet."""
-    import cv2
-    boxes = []
-    for j, label in enumerate(labels):
-        top, c = y + 22 * j, COLOURS[j % len(COLOURS)]
-        (w, h), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
-        img = np.hstack([img, np.full((len(img), max(0, x + 30 + w - img.shape[1]), 3), 255, np.uint8)])
-        cv2.line(img, (x, top + h // 2), (x + 16, top + h // 2), c, 2)
-        text(img, label, x + 22, top + h, 0.45, c)
-        boxes.append((x - 2, top, x + 22 + w, top + h + base))             # - 2: the line's width
-    return img, boxes
-
-
-def world_figure(policy, out_dir, seed=VAL_SEED, t=20):
-    """The paper's qualitative figure: ground truth, Current Reconstruction and Future Prediction, RGB and depth,
-    both views, at step t of an expert episode of a validation seed, written as out_dir/world.png; the decoded
-    Gaussians of that frame go beside it as .ply (export_world). policy: with its head. Returns the PNG's path."""
-    if policy.head is None:
-        raise ValueError(f"variant {policy.cfg.variant!r} has no World Representation Head to visualise")
-    cfg, env = policy.cfg, sim.PickPlaceEnv(image_size=policy.cfg.image_size)
-    frames = [env.reset(seed=seed)[0]]
-    while len(frames) <= t + max(cfg.horizons):
-        frames.append(env.step(env.expert_action())[0])
-    batch = obs_to_batch([frames[t]], "cpu")
-    policy = policy.eval()
-    with torch.no_grad():
-        gaussians = policy.decode_world(policy.encode(batch), batch, torch.arange(1))
-        columns = [("ground truth t", frames[t]), ("current recon.", losses.render(
-            losses.per_view(gaussians, cfg.n_views), seen_from(frames[t])))]
-        if cfg.has_future:
-            slot, h = len(cfg.horizons) - 1, cfg.horizons[-1]
-            future = {k: gaussians["future"][k][:, slot] for k in losses.GAUSS}
-            columns += [(f"ground truth t+{h}", frames[t + h]), (f"future pred. t+{h}", losses.render(
-                losses.per_view(future, cfg.n_views), seen_from(frames[t + h])))]
-    os.makedirs(out_dir, exist_ok=True)
-    export_world(gaussians, cfg, batch["viewmat"][0, 0], out_dir)
-    path = os.path.join(out_dir, "world.png")
-    gt = frames[t]["depth"][frames[t]["valid"]]
-    lo, hi = float(gt.min()), float(gt.max())
-    write_png(path, np.concatenate([figure_column(name, im, lo, hi) for name, im in columns], 1))
-    return path
-
-
-def seen_from(obs):
-    """Views' cameras, with their images for the size, as losses.render takes them: obs "rgb" (V,H,W,3) uint8, "K",
-    "viewmat"; V may be any number of images."""
-    return {"rgb": torch.from_numpy(obs["rgb"]).permute(0, 3, 1, 2).float() / 255, "K": torch.from_numpy(obs["K"]),
-            "viewmat": torch.from_numpy(obs["viewmat"])}
-
-
-def figure_column(name, im, lo, hi):
-    """One labelled column of the figure: RGB over depth (viridis between lo and hi metres, black where
-    invalid) for each view; im is an observation (the ground truth) or a render (rgb, depth, alpha)."""
-    import cv2
-    if isinstance(im, dict):
-        rgb, depth, valid = im["rgb"], im["depth"], im["valid"]
-    else:
-        rgb = (im[0].permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).astype(np.uint8)
-        depth, valid = im[1][:, 0].numpy(), im[2][:, 0].numpy() > 0.5
-    rows = []
-    for v in range(len(rgb)):
-        d = ((depth[v] - lo) / max(hi - lo, 1e-6)).clip(0, 1)
-        dimg = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
-        dimg[~valid[v]] = 0
-        rows += [np.ascontiguousarray(rgb[v][..., ::-1]), dimg]
-    col = cv2.resize(np.concatenate(rows, 0), None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
-    label = np.full((24, col.shape[1], 3), 255, np.uint8)
-    cv2.putText(label, name, (4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-    return np.concatenate([label, col], 0)
-
-
-def export_world(gaussians, cfg, viewmat, out_dir):
-    """The decoded worlds of one frame as INRIA .ply files (splat.write_ply): world_current.ply and, for each
-    future horizon h, world_t+<h>.ply. Colours are the degree-1 SH seen from the agentview (viewmat (4,4)), the
-    figure's camera, baked to degree 0. Returns the paths."""
-    worlds = [("current", {k: gaussians[k][0] for k in losses.GAUSS})]
-    if cfg.has_future:
-        worlds += [(f"t+{h}", {k: gaussians["future"][k][0, s] for k in losses.GAUSS})
-                   for s, h in enumerate(cfg.horizons)]
-    paths, eye = [], splat.camera_centers(viewmat[None])
-    for name, g in worlds:
-        colors = splat.sh_to_color(g["sh"][None], g["means"][None], eye)[0]  # (N, 3)
-        paths.append(os.path.join(out_dir, f"world_{name}.ply"))
-        splat.write_ply(paths[-1], g["means"], g["quats"], g["scales"], g["opacities"], colors)
-    return paths
-
-
-def world_metrics(policy, episodes=4, seed=VAL_SEED, every=4, shift="standard", strength=1, data_dir=None):
-    """The decoded world measured on held-out frames: every `every`-th step of expert episodes of validation seeds
-    (fixed camera, or seen under `shift` at `strength`; cached in data_dir, default data/world_val[_<shift><s>]).
-    Each render at full size, both views, against the simulator's image: PSNR (dB) and depth L1 (cm) on object
-    pixels (any body but the world's: gripper, cube, plates) and on table pixels (the world body: table and
-    floor); for residual futures the end-point error (cm) of m * delta_mu against the exact 3D flow on moving
-    Gaussians, next to predicting no motion. Returns rows of a table."""
-    cfg = policy.cfg
-    if policy.head is None:
-        raise ValueError(f"variant {cfg.variant!r} has no World Representation Head to measure")
-    data_dir = data_dir or "data/world_val" + ("" if shift == "standard" else f"_{shift}{strength:g}")
-    eps = sim.load_demos(sim.collect(episodes, seed=seed, out_dir=data_dir, image_size=cfg.image_size,
-                                     camera_jitter=False, verbose=False, shift=shift, strength=strength))
-    s, sums = cfg.image_size // cfg.field_size, {("current", "mse object"): [0.0, 0]}  # current first
-    policy = policy.eval()
-    for ep in eps:
-        T, ts = len(ep["state"]), np.arange(0, len(ep["state"]), every)
-        batch = obs_to_batch([{**{k: ep[k][t] for k in ("rgb", "state", "K", "viewmat")},
-                               "instruction": ep["instruction"]} for t in ts], "cpu")
-        with torch.no_grad():
-            gaussians = policy.decode_world(policy.encode(batch), batch, torch.arange(len(ts)))
-        renders = [("current", gaussians, ts)]
-        for slot, h in enumerate(cfg.horizons if cfg.has_future else ()):
-            ok = ts + h < T
-            renders.append((f"future t+{h}", {k: gaussians["future"][k][ok, slot] for k in losses.GAUSS}, ts[ok] + h))
-            if gaussians["future"]["motion"] is not None:                    # residual futures: flow per Gaussian
-                flow, static, supervised = losses.gaussian_flow(ep, ts[ok], ts[ok] + h, s)
-                moving = (supervised & ~static).reshape(len(flow), -1)
-                flow = flow.reshape(len(flow), -1, 3)                    # (n, N, 3) in the Gaussians' order
-                motion = gaussians["future"]["motion"][ok, slot]
-                _accumulate(sums, (f"future t+{h}", "flow"), (motion - flow).norm(dim=-1) * 100, moving)
-                _accumulate(sums, (f"future t+{h}", "no motion"), flow.norm(dim=-1) * 100, moving)
-        for name, gauss, at in renders:
-            if len(at) == 0:
-                continue
-            tgt = seen_from({k: ep[k][at].reshape(-1, *ep[k].shape[2:]) for k in ("rgb", "K", "viewmat")})
-            with torch.no_grad():
-                rgb, depth, _ = losses.render(losses.per_view(gauss, cfg.n_views), tgt)
-            seg = torch.from_numpy(ep["seg"][at]).flatten(0, 1)[:, None]  # (n*V, 1, H, W)
-            valid = torch.from_numpy(ep["valid"][at]).flatten(0, 1)[:, None]
-            err = ((rgb - tgt["rgb"]) ** 2).mean(1, keepdim=True)
-            derr = (depth - torch.from_numpy(ep["depth"][at]).flatten(0, 1)[:, None]).abs() * 100
-            for region, mask in (("object", valid & (seg > 0)), ("table", valid & (seg == 0))):
-                _accumulate(sums, (name, "mse " + region), err, mask)
-                _accumulate(sums, (name, "depth " + region), derr, mask)
-    rows = []
-    for name in dict.fromkeys(k[0] for k in sums):
-        row = {"render": name}
-        for region in ("object", "table"):
-            row[f"PSNR {region} (dB)"] = -10 * math.log10(max(_mean(sums, (name, "mse " + region)), 1e-10))
-            row[f"depth L1 {region} (cm)"] = _mean(sums, (name, "depth " + region))
-        if (name, "flow") in sums:
-            row["flow EPE (cm)"] = _mean(sums, (name, "flow"))
-            row["no-motion EPE (cm)"] = _mean(sums, (name, "no motion"))
-        rows.append(row)
-    return rows
-
-
-def _accumulate(sums, key, x, mask):
-    """sums[key] += [sum of x over mask, pixels in mask]."""
-    entry = sums.setdefault(key, [0.0, 0])
-    entry[0] += float((x * mask).sum())
-    entry[1] += int(mask.expand_as(x).sum())
-
-
-def _mean(sums, key):
-    """The mean that _accumulate gathered under key (0 over no pixels)."""
-    return sums[key][0] / max(sums[key][1], 1)
-
-
-def feature_change(policy, shifts=("camera", "light", "background"), episodes=20, seed=VAL_SEED, tasks=1):
-    """How far a shift moves the policy, on the first frame of the same validation seeds (same layout and state),
-    levels 1-5 in turn: |f(shifted) - f(standard)| / |f(standard)| of the stem's output and of the backbone's
-    output (image and word tokens), and how far the first action chunk's gripper path (its actions' xyz, clipped
-    as sim.step clips them, summed; same flow noise) moves, in cm; camera, light and background leave the right
-    path where it is. Returns {shift: {measure: value}}, and under "flow noise" the path's change under a second
-    noise draw alone, for scale."""
-    env, policy = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval()
-    device = next(policy.parameters()).device
-    gen = torch.Generator().manual_seed(seed)
-    noise = torch.randn(2, episodes, policy.cfg.chunk, policy.cfg.action_dim, generator=gen)  # (2, E, H_a, A)
-
-    def encode(shift):
-        obs = [env.reset(seed=seed + i, options={"shift": shift, "strength": LEVELS[i % len(LEVELS)]})[0]
-               for i in range(episodes)]
-        batch = obs_to_batch(obs, device)
-        with torch.no_grad():
-            return batch, policy.encode(batch)
-
-    def path(batch, prefix, draw=0):  # (E, 3) metres
-        actions = policy.sample_actions(batch, noise[draw].to(device), prefix=prefix)  # (E, H_a, A) raw units
-        return actions[:, :, :3].clamp(-sim.MAX_DELTA, sim.MAX_DELTA).sum(1)
-
-    batch0, p0 = encode("standard")
-    base = path(batch0, p0)
-
-    def rel(a, b):                                                       # mean |a - b| / |b| over the episodes
-        return float(((a - b).norm(dim=1) / b.norm(dim=1)).mean())
-
-    def cm(x):                                                           # mean distance from base, cm
-        return float((x - base).norm(dim=1).mean() * 100)
-    change = {}
-    for shift in shifts:
-        batch, p = encode(shift)
-        change[shift] = {"stem change": rel(p.img_feat.flatten(1), p0.img_feat.flatten(1)),
-                         "backbone change": rel(p.h_vl.flatten(1), p0.h_vl.flatten(1)),
-                         "path change (cm)": cm(path(batch, p))}
-    change["flow noise"] = {"path change (cm)": cm(path(batch0, p0, draw=1))}
-    return change
-
-
-def attention_shares(policy, conditions=(("standard", 1), ("camera", 1.5)), episodes=20, seed=VAL_SEED, tasks=1):
-    """What the expert reads: per layer, the share of its action tokens' attention mass on the prefix's image, word,
-    World State (Z^S) and World Prediction (Z^P) tokens and on its own suffix (state and action tokens), averaged
-    over heads, action tokens, the flow steps of one action chunk and the first frames of `episodes` validation
-    seeds, per (shift, strength) condition. The weights are recomputed from each layer's queries and keys as
-    scaled_dot_product_attention forms them. Returns rows of a table."""
-    env, policy, cfg = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval(), policy.cfg
-    device = next(policy.parameters()).device
-    ends = np.cumsum([0, *prefix_groups(cfg).values()])
-    groups = {g: slice(a, b) for g, a, b in zip(prefix_groups(cfg), ends[:-1], ends[1:])}
-    groups["suffix"] = slice(ends[-1], None)
-    rows = []
-    for shift, strength in conditions:
-        obs = [env.reset(seed=seed + i, options={"shift": shift, "strength": strength})[0] for i in range(episodes)]
-        batch, qkv = obs_to_batch(obs, device), []
-        hooks = [b.qkv.register_forward_hook(lambda m, i, out: qkv.append(out)) for b in policy.expert.layers]
-        with torch.no_grad():
-            prefix = policy.encode(batch)
-            noise = torch.randn(episodes, cfg.chunk, cfg.action_dim, generator=torch.Generator().manual_seed(seed))
-            policy.sample_actions(batch, noise.to(device), prefix=prefix)
-        for h in hooks:
-            h.remove()
-        mass = torch.zeros(cfg.n_layers, prefix_tokens(cfg) + 1 + cfg.chunk)
-        for j, out in enumerate(qkv):                                    # flow step j // n_layers, layer j % n_layers
-            q, k, _ = out.unflatten(-1, (3, cfg.n_heads, -1)).permute(2, 0, 3, 1, 4)  # each (B, h, 1 + H_a, hd)
-            keys = torch.cat([prefix.kv[j % cfg.n_layers][0], k], 2)       # (B, h, Lp + 1 + H_a, hd)
-            keep = torch.cat([prefix.mask, torch.ones(episodes, k.shape[2], dtype=torch.bool, device=device)], 1)
-            logits = (q @ keys.transpose(-1, -2) / math.sqrt(q.shape[-1])).masked_fill(~keep[:, None, None], -math.inf)
-            mass[j % cfg.n_layers] += logits.softmax(-1)[:, :, 1:].mean((0, 1, 2)).cpu()  # the action tokens' queries
-        mass /= len(qkv) // cfg.n_layers
-        for layer in range(cfg.n_layers):
-            rows.append({"condition": f"{shift}" + (f" {strength:g}" if shift != "standard" else ""), "layer": layer,
-                         **{g: float(mass[layer, sl].sum()) for g, sl in groups.items()}})
-    return rows
-
-
-def chunk_latency(policies, obs, repeats=30):
-    """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm, for each policy;
-    the policies take turns, so that load from other processes hits them alike."""
-    device = next(policies[0].parameters()).device
-    batch = obs_to_batch([obs], device)
-
-    def sync():                                                          # a CUDA call returns before it is done
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-    times = [[] for _ in policies]
-    for i in range(3 + repeats):                                         # 3 warm-up rounds
-        for p, t in zip(policies, times):
-            sync()
-            t0 = time.perf_counter()
-            p.sample_actions(batch)
-            sync()
-            if i >= 3:
-                t.append(time.perf_counter() - t0)
-    return [float(np.median(t)) for t in times]
-
-
-def prefix_groups(cfg):
-    """The prefix's token groups in their order, and their sizes."""
-    tokens = cfg.has_world_tokens
-    return {"image": cfg.n_views * (cfg.image_size // 2 ** cfg.stem_layers) ** 2, "words": cfg.max_text_len,
-            "Z^S": cfg.n_state_tokens * tokens, "Z^P": cfg.n_pred_tokens * tokens}
-
-
-def prefix_tokens(cfg):
-    return sum(prefix_groups(cfg).values())
-
-
-def latency(policy, pi05_ckpt):
-    if os.path.exists(pi05_ckpt):
-        base, name = model.Policy.from_checkpoint(model.load_checkpoint(pi05_ckpt)).deploy(), f"pi05 ({pi05_ckpt})"
-    else:
-        base = model.Policy(model.ModelConfig(**{**policy.cfg.__dict__, "variant": "pi05"})).deploy()
-        name = "pi05 (same size, untrained)"
-    obs, _ = sim.PickPlaceEnv().reset(seed=EVAL_SEED)
-    rows = [(name, base), (f"{policy.cfg.variant} (deployed)", policy)]
-    for n in (256, 1024):  # dense prefixes standing in for GaussianDream's 1024 tokens; untrained, timing only
-        g = math.isqrt(n)
-        cfg = model.ModelConfig(**{**policy.cfg.__dict__, "n_state_tokens": n,
-                                   "field_size": max(g, policy.cfg.field_size)})
-        rows.append((f"dense prefix, {n} + {cfg.n_pred_tokens} world tokens (untrained)", model.Policy(cfg).deploy()))
-    device = next(policy.parameters()).device
-    t = chunk_latency([p.to(device) for _, p in rows], obs)
-    print("| policy | prefix tokens | ms / action chunk | ratio |\n|---|---|---|---|")
-    for (n, p), ti in zip(rows, t):
-        print(f"| {n} | {prefix_tokens(p.cfg)} | {ti * 1e3:.1f} | {ti / t[0]:.2f} |")
+    sizes, x, y = [cv2.getTextSize(v, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0] for v in labels], x1 + 12, py(ticks[-1])
+    img = np.hstack([img, np.full((len(img), x + 30 + max(w for w, _ in sizes) - img.shape[1], 3), 255, np.uint8)])
+    for j, (label, (w, h)) in enumerate(zip(labels, sizes)):
+        cv2.line(img, (x, y + 22 * j + h // 2), (x + 16, y + 22 * j + h // 2), COLOURS[j % len(COLOURS)], 2)
+        text(img, label, x + 22, y + 22 * j + h, 0.45, COLOURS[j % len(COLOURS)])
+    return img, [(x - 2, y + 22 * j, x + 22 + w, y + 22 * j + h + 7) for j, (w, h) in enumerate(sizes)]  # 2: line
 
 
 def markdown(rows):
-    """A list of dicts -> a markdown table, one column per key seen (blank where a row lacks it), floats to 3
-    significant digits."""
+    """A list of dicts -> a markdown table, one column per key seen (blank where a row lacks it), floats to 3 digits."""
     keys = list(dict.fromkeys(k for r in rows for k in r))
-    return "\n".join([f"| {' | '.join(keys)} |", "|---" * len(keys) + "|"]
-                     + [f"| {' | '.join(_cell(r[k]) if k in r else '' for k in keys)} |" for r in rows])
-
-
-def _cell(v):
-    """A markdown table cell: a float to 3 significant digits."""
-    return f"{v:.3g}" if isinstance(v, float) else str(v)
+    cell = [[(f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k])) if k in r else "" for k in keys] for r in rows]
+    return "\n".join([f"| {' | '.join(keys)} |", "|---" * len(keys) + "|"] + [f"| {' | '.join(c)} |" for c in cell])
 
 
 # ------------------------------------------------------------------ plumbing: files, threads, after training, the CLI
@@ -799,8 +754,7 @@ def write_video(path, frames, success, fps=10):
 
 
 def write_file(path, data):
-    """bytes to path (its folder made if missing) through a temp file and a rename: an interrupted run never
-    leaves half a report or picture."""
+    """bytes to path (its folder made if missing) by a temp file and a rename: no half report or picture, ever."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path + ".tmp", "wb") as f:
         f.write(data)
@@ -809,6 +763,7 @@ def write_file(path, data):
 
 def write_json(path, obj):
     write_file(path, json.dumps(obj, indent=1).encode())
+    return obj
 
 
 def write_png(path, img):
@@ -836,18 +791,16 @@ def read_report(path):
 
 
 def report_meta(ckpt, path):
-    """What a report records of the checkpoint it evaluated; compare() groups reports by "run", the variant plus
-    what the run changed of the default recipe (train.run_label)."""
+    """What a report records of its checkpoint; compare() groups reports by "run" (train.run_label)."""
     tc = ckpt["train_config"]
     return {"variant": ckpt["model_config"]["variant"], "run": ckpt["run"], "ckpt": path, "train_seed": tc["seed"],
             "train_steps": ckpt["step"], "base_sha256": None if tc["from_scratch"] else tc["base_sha256"]}
 
 
 def free_cores(sample=0.1, stat="/proc/stat"):
-    """The thread count for this machine as it is now: its cores minus those busy with other work, sampled over
-    `sample` seconds before any of ours runs (Linux /proc/stat; elsewhere the load average), at most torch's
-    default; OMP_NUM_THREADS, when set, pins it. A thread pool that shares a core with another program stalls at
-    every barrier, slower than one thread alone (results/README.md, "Speed")."""
+    """The thread count for this machine now: its cores minus those busy with other work, sampled over `sample`
+    seconds before any of ours runs (/proc/stat; else the load average), at most torch's default; OMP_NUM_THREADS
+    pins it. A pool sharing a core with another program is slower than one thread (results/README.md, "Speed")."""
     n = os.cpu_count() or 1
     if "OMP_NUM_THREADS" in os.environ or torch.get_num_threads() == 1:
         return torch.get_num_threads()
@@ -892,20 +845,19 @@ def check_device(name):
 
 
 def check_out(path, make=True):
-    """ValueError unless `path` is, or can be made, a writable folder; make: makes it (a folder that cannot be made
-    is refused here, whatever os.access says), else only checks (creates nothing)."""
+    """ValueError unless `path` is, or can be made, a writable folder; make: makes it, so that one that cannot be
+    made is refused whatever os.access says (else this creates nothing)."""
     there = os.path.abspath(path)
     while not os.path.exists(there):                                     # the nearest part that exists
         there = os.path.dirname(there)
     if not os.path.isdir(there):
         raise ValueError(f"output folder {path}: {there} is a file, not a folder")
     try:
-        if make:
-            os.makedirs(path, exist_ok=True)
+        os.makedirs(there := path if make else there, exist_ok=True)     # not make: there exists, nothing is made
     except OSError as e:
         raise ValueError(f"output folder {path} cannot be made ({e.strerror or e})") from e
-    if not os.access(path if make else there, os.W_OK):
-        raise ValueError(f"output folder {path}: {path if make else there} cannot be written")
+    if not os.access(there, os.W_OK):
+        raise ValueError(f"output folder {path}: {there} cannot be written")
 
 
 def parse_args(argv=None):
@@ -946,8 +898,7 @@ def parse_args(argv=None):
 
 
 def check_args(p, args):
-    """parse_args' checks of the values given: p.error (exit 2, one line) names the first bad one; --strengths
-    becomes a list of numbers."""
+    """parse_args' checks: p.error (exit 2, one line) names the first bad value; --strengths becomes numbers."""
     if args.shift != "all" and args.shift not in sim.SHIFTS:
         p.error(f"unknown shift {args.shift!r}; valid: {', '.join(sim.SHIFTS)}, all")
     if args.sweep is not None and args.sweep not in sim.SHIFTS[1:]:
@@ -980,31 +931,25 @@ def check_args(p, args):
 
 def main(argv=None):
     args = parse_args(argv)
-    if args.compare:
-        try:
-            print(compare(args.compare, args.chart))
-        except ValueError as e:
-            print(f"evaluate.py: error: {e}", file=sys.stderr)
-            return 2
-        return 0
-    torch.set_num_threads(free_cores())
     if args.sweep or args.strength:                                      # a curve, or one strength of one shift
         args.shift, args.strengths = args.sweep or args.shift, args.strengths if args.sweep else [args.strength]
     tag = "world" if args.visualize else f"sweep_{args.sweep}" if args.sweep else f"eval_{args.shift}" + (
         f"_s{args.strength:g}" if args.strength else "")
-    if args.ckpt is None and not args.expert:
-        args.ckpt = DEFAULT_CKPT if os.path.exists(DEFAULT_CKPT) else SHIPPED_CKPT
-        if args.ckpt == SHIPPED_CKPT:
-            print(f"no {DEFAULT_CKPT} yet: evaluating the shipped {SHIPPED_CKPT} (python train.py trains your own)")
-    out = args.out or os.path.join("runs", "expert" if args.expert else os.path.basename(os.path.dirname(
-        os.path.abspath(args.ckpt))), tag)
     try:
+        if args.compare:
+            print(compare(args.compare, args.chart))
+            return 0
+        torch.set_num_threads(free_cores())
+        if args.ckpt is None and not args.expert:
+            args.ckpt = DEFAULT_CKPT if os.path.exists(DEFAULT_CKPT) else SHIPPED_CKPT
+            if args.ckpt == SHIPPED_CKPT:
+                print(f"no {DEFAULT_CKPT} yet: evaluating the shipped {SHIPPED_CKPT} (python train.py trains your own)")
+        out = args.out or os.path.join("runs", "expert" if args.expert else os.path.basename(os.path.dirname(
+            os.path.abspath(args.ckpt))), tag)
         if not args.expert:
-            ckpt = model.load_checkpoint(args.ckpt)
-            policy = model.Policy.from_checkpoint(ckpt)
+            policy = model.Policy.from_checkpoint(ckpt := model.load_checkpoint(args.ckpt))
             if args.exec_steps > policy.cfg.chunk:
-                raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk length), got "
-                                 f"{args.exec_steps}")
+                raise ValueError(f"--exec-steps must be in 1..{policy.cfg.chunk} (the chunk), got {args.exec_steps}")
         if not (args.probe or args.latency):                             # they write nothing
             check_out(out)                                               # made before the first episode
         if args.visualize:                                               # along the sweep: the world's errors alone
@@ -1012,10 +957,9 @@ def main(argv=None):
                 print("figure:", world_figure(policy, out), "and the decoded Gaussians as .ply files beside it")
             rows = [{**({"strength": x} if args.sweep else {}), **r} for x in (args.strengths if args.sweep else [0])
                     for r in world_metrics(policy, shift=args.sweep if x else "standard", strength=x or 1)]
-            write_json(os.path.join(out, f"world_{args.sweep}.json" if args.sweep else "world.json"),
-                       {"ckpt": args.ckpt, "train_seed": ckpt["train_config"]["seed"], "rows": rows,
-                        **({"sweep": args.sweep} if args.sweep else {})})
-            print(markdown(rows))
+            print(markdown(write_json(os.path.join(out, f"world_{args.sweep}.json" if args.sweep else "world.json"), {
+                "ckpt": args.ckpt, "train_seed": ckpt["train_config"]["seed"], "rows": rows,
+                **({"sweep": args.sweep} if args.sweep else {})})["rows"]))
             return 0
     except (FileNotFoundError, ValueError) as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
@@ -1036,8 +980,7 @@ def main(argv=None):
 
 
 def run(policy, args, out, meta, tasks):
-    """The closed-loop evaluation the command line asks for: the levels pooled per shift, or a sweep of strengths;
-    prints its table."""
+    """The closed-loop evaluation asked for, the levels pooled per shift or a sweep of strengths; prints its table."""
     t0, exec_steps = time.perf_counter(), args.exec_steps if policy is not None else 1
     if args.sweep or args.strength:
         report = sweep(policy, args.shift, args.strengths, args.episodes, args.seed, exec_steps, out, args.videos,
@@ -1045,9 +988,8 @@ def run(policy, args, out, meta, tasks):
         print(markdown([{"strength": k, "success": r["success"], "episodes": r["episodes"]}
                         for k, r in report["rates"].items()]))
     else:
-        shifts = list(sim.SHIFTS) if args.shift == "all" else [args.shift]
-        report = evaluate(policy, shifts, args.episodes, args.seed, LEVELS, exec_steps, out, args.videos, args.batch,
-                          meta=meta, tasks=tasks)
+        report = evaluate(policy, list(sim.SHIFTS) if args.shift == "all" else [args.shift], args.episodes, args.seed,
+                          LEVELS, exec_steps, out, args.videos, args.batch, meta=meta, tasks=tasks)
         print_table(report)
     print(f"report: {os.path.join(out, 'report.json')} ({len(report['episodes'])} episodes in "
           f"{time.perf_counter() - t0:.0f} s, {args.batch} at a time)")

@@ -240,8 +240,7 @@ class Backbone(nn.Module):
         self.norm = nn.RMSNorm(d)
 
     def forward(self, rgb, ids, text_mask, tokens=None, read_words=False):
-        """The Encoded prefix of images, words and the world tokens Z^S, Z^P (tokens, WorldTokens' output); its `text`,
-        the words' mean state entering the last layer, only when read_words."""
+        """The Encoded prefix of the images, the words and the world tokens Z^S, Z^P; its `text` only if read_words."""
         B, V = rgb.shape[:2]
         pix = torch.cat([rgb.flatten(0, 1) * 2 - 1, self.coords.expand(B * V, -1, -1, -1)], 1)  # (B*V, 5, H, W)
         mid = self.stem[:self.fine_end](pix)  # (B*V, c, f, f) f^img
@@ -422,10 +421,9 @@ class WorldHead(nn.Module):
         return gaussians
 
     def h_delta(self, field, h_pred):
-        """H_delta, the future residual (eq:future_residual): (delta_mu, m) = H_delta(F^G_i, H^P_h, e_h), an MLP
-        (delta) on [F^G_i, H^P_h + e_h] whose first layer is split in two, field_proj on F^G_i (computed once for
-        every horizon) plus pred_proj on H^P_h + e_h. field F^G (B, V, C, f, f), h_pred H^P (B, Hn, d) -> delta_mu
-        (B, Hn, N, 3) metres and the gate m (B, Hn, N) in [0, 1] (None without gating: m = 1)."""
+        """(delta_mu, m) = H_delta(F^G_i, H^P_h, e_h) (eq:future_residual): the MLP delta on [F^G_i, H^P_h + e_h],
+        its first layer split into field_proj(F^G), once for all horizons, and pred_proj(H^P + e_h). field F^G
+        (B, V, C, f, f), h_pred H^P (B, Hn, d) -> delta_mu (B, Hn, N, 3) metres, m (B, Hn, N) in [0, 1], None: m = 1."""
         B, C = field.shape[0], self.cfg.field_dim
         horizon = self.pred_proj(h_pred + self.horizon_emb)[:, :, None]  # (B, Hn, 1, C) from H^P_h and e_h
         cell = self.field_proj(field.permute(0, 1, 3, 4, 2).reshape(B, 1, -1, C))  # (B, 1, N, C) from F^G_i

@@ -668,10 +668,9 @@ def main(argv=None):
 
 
 def preflight(cfg, model_fields, out, base_out, resume, overwrite):
-    """What a run checks before it writes anything: its folder can be written; resuming, that its checkpoint opens;
-    otherwise, that it replaces no run (or base) unless asked to (--overwrite); fine-tuning, the base; then it makes
-    the folder. Raises OSError or ValueError with the one line to print; returns the base (None from scratch or
-    resuming)."""
+    """What a run checks before it writes anything: its folder can be made; resuming, that its checkpoint opens; else
+    that it replaces no run (or base) unless asked to (--overwrite), the base when fine-tuning, then it makes the
+    folder. Raises OSError or ValueError with the one line to print; returns the base (None: from scratch, resuming)."""
     evaluate.check_out(out, make=False)
     ckpt = os.path.join(out, "ckpt.pt")
     if resume:
