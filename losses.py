@@ -1,14 +1,15 @@
-"""The joint objective of GaussianDream++: L = L_act + lambda_cur L_cur + lambda_fut L_fut (eq:joint_objective).
+"""The joint objective of GaussianDream++, L = L_act + lambda_cur L_cur + lambda_fut L_fut: Eq. 16 (eq:joint_objective;
+equations are numbered as the paper's PDF prints them).
 
   L_act  flow-matching velocity MSE of the Action Expert (pi0 / pi0.5).
-  L_cur  the Current World G_t rendered with the cameras of t against the observation at t (eq:current_objective):
-         RGB (L1 + D-SSIM), metric depth and alpha on valid pixels, and a scale regulariser. Metric depth is
+  L_cur  (Eq. 10, eq:current_objective) the Current World G_t rendered with the cameras of t against the observation
+         at t: RGB (L1 + D-SSIM), metric depth and alpha on valid pixels, and a scale regulariser. Metric depth is
          supervised twice: the rendered depth, and the depth map bar D_t that H_geo predicts for every view
-         (eq:gaussian_attributes), at each Gaussian's pixel.
-  L_fut  each Future World G_{t+h} rendered with the cameras of t+h against the observation at t+h (RGB, depth),
-         the 3D motion of each Gaussian against the exact flow of its source pixel (L_flow) and, for gated futures,
-         static consistency (L_stat), both squared errors in dm^2 (eq:future_objective). scene_flow computes
-         the exact flow they compare with, from the demos' depth, segmentation and every body's pose.
+         (Eq. 6, eq:gaussian_attributes), at each Gaussian's pixel.
+  L_fut  each Future World G_{t+h} rendered with the cameras of t+h against the observation at t+h (RGB, depth), the 3D
+         motion of each Gaussian against the exact flow of its source pixel (L_flow) and, for gated futures, static
+         consistency (L_stat), both squared errors in dm^2 (Eq. 15, eq:future_objective). scene_flow computes the exact
+         flow they compare with, from the demos' depth, segmentation and every body's pose.
   L_target  with ModelConfig.target_readout only (not in the paper): the named object's and plate's world
          positions read out of the words' states, squared error in decimetres, a grounding auxiliary.
 
@@ -88,8 +89,8 @@ def masked_mean(x, mask):
 
 def render(gauss, tgt, rasterize=splat.rasterize):
     """Render M images of Gaussians gauss[k] (M,N,...) with the target cameras tgt["K"] (M,3,3) at the target's
-    size and tgt["viewmat"] (M,4,4) (eq:current_render, eq:future_render): rgb, depth, alpha (M,C,S,S). rasterize:
-    splat.rasterize, or splat.rasterize_dense (its reference, which --bench times)."""
+    size and tgt["viewmat"] (M,4,4) (Eq. 9, eq:current_render; Eq. 14, eq:future_render): rgb, depth, alpha (M,C,S,S).
+    rasterize: splat.rasterize, or splat.rasterize_dense (its reference, which --bench times)."""
     size = tgt["rgb"].shape[-1]
     colors = splat.sh_to_color(gauss["sh"], gauss["means"], splat.camera_centers(tgt["viewmat"]))  # (M, N, 3)
     images = rasterize(gauss["means"], gauss["quats"], gauss["scales"], gauss["opacities"], colors, tgt["viewmat"],
@@ -112,13 +113,13 @@ def photometric(rgb, target, w):
 
 def current_loss(gaussians, tgt, w, rasterize=splat.rasterize):
     """L_cur = lambda_rgb L_rgb + lambda_depth L_depth + lambda_alpha L_alpha + lambda_reg L_reg
-    (eq:current_objective). gaussians: the Current World of R samples (R,N,...); tgt: their images seen from V views,
-    (R*V, ...) sample-major: "rgb" (R*V,3,S,S), "depth" and "valid" (R*V,1,S,S), "K" at size S, "viewmat", and
+    (Eq. 10, eq:current_objective). gaussians: the Current World of R samples (R,N,...); tgt: their images seen from V
+    views, (R*V, ...) sample-major: "rgb" (R*V,3,S,S), "depth" and "valid" (R*V,1,S,S), "K" at size S, "viewmat", and
     for every view (rendered or not) the depth and validity at each Gaussian's pixel, "gauss_depth" and
     "gauss_valid" (R,V_all,f,f). Returns the loss, its terms and the rendered images."""
     V = len(tgt["K"]) // len(gaussians["means"])
     rgb, depth, alpha = render(per_view(gaussians, V), tgt, rasterize)
-    # Depth twice: the render, and bar D_t (eq:gaussian_attributes) of every view, so that each view's own
+    # Depth twice: the render, and bar D_t (Eq. 6, eq:gaussian_attributes) of every view, so that each view's own
     # Gaussians are placed even where the other view's already draw its pixels.
     terms = {"rgb": photometric(rgb, tgt["rgb"], w),
              "depth": masked_mean((depth - tgt["depth"]).abs(), tgt["valid"]),
@@ -131,8 +132,8 @@ def current_loss(gaussians, tgt, w, rasterize=splat.rasterize):
 
 
 def future_loss(future, tgt, w, rasterize=splat.rasterize):
-    """L_fut (eq:future_objective) = lambda_rgb L_rgb + lambda_depth L_depth over the Future Worlds G_{t+h} seen with
-    the cameras of t+h, + lambda_flow L_flow + lambda_stat L_stat for residual futures. future: the head's futures
+    """L_fut (Eq. 15, eq:future_objective) = lambda_rgb L_rgb + lambda_depth L_depth over the Future Worlds G_{t+h} seen
+    with the cameras of t+h, + lambda_flow L_flow + lambda_stat L_stat for residual futures. future: the head's futures
     of R samples at the horizon slots tgt["slot"] (Hr,), each (R,Hn,N,...); tgt images (R*Hr*V, ...) in (sample,
     slot, view) order, "horizon_valid" (R,Hr) where t+h lies inside the episode, per-Gaussian "flow" (R,Hr,N,3),
     "flow_valid" and "static" (R,Hr,N). The weight w_h is uniform: every rendered image counts the same."""
@@ -173,7 +174,7 @@ def target_loss(out, positions):
 
 
 def total_loss(out, targets, w, rasterize=splat.rasterize):
-    """L = L_act + lambda_cur L_cur + lambda_fut L_fut (eq:joint_objective). out: the policy's forward dict;
+    """L = L_act + lambda_cur L_cur + lambda_fut L_fut (Eq. 16, eq:joint_objective). out: the policy's forward dict;
     targets: {"cur": ..., "fut": ...} for the samples the head decoded ({} without a head), and "positions"
     (B, 2, 3) the named object's and plate's world positions when the policy reads them out (target_readout).
     Returns the loss and a dict of float terms for the log ("act", "cur_rgb", ..., "fut_flow", ...)."""
@@ -200,7 +201,7 @@ def total_loss(out, targets, w, rasterize=splat.rasterize):
 
 # ------------------------------------------------------------------ L_flow's target: the exact scene flow
 def scene_flow(depth, K, viewmat, seg, valid, poses_t, poses_th, image_size, static_tol=1e-3):
-    """The exact 3D flow from t to t+h of each field cell's pixel, L_flow's target (eq:future_objective), and a
+    """The exact 3D flow from t to t+h of each field cell's pixel, L_flow's target (Eq. 15, eq:future_objective), and a
     static mask. depth, seg (body id, -1 none), valid (B,V,h,w) at the cells' pixels (model.at_gaussians) of
     images image_size wide (the field's stride is image_size / h, as in model.camera_rays); K (B,V,3,3), viewmat
     (B,V,4,4) at t; poses_t, poses_th (B,nbody,7) every body's world position and quaternion (wxyz) at t and t+h.

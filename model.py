@@ -2,12 +2,16 @@
 GaussianDream++ policy at teaching scale (paper Sec. 3).
 
 A PaliGemma-style prefix [image tokens, language tokens, World State Tokens Z^S, World Prediction Tokens Z^P] runs
-through a bidirectional transformer (eq:world_backbone). A pi0/pi0.5-style flow-matching Action Expert with its own,
-smaller weights attends to that prefix layer by layer and turns a robot-state token and noisy action tokens into a
-velocity (eq:world_conditioned_action). During training only, the World Representation Head decodes H^S into a dense
-pixel-aligned field of 3D Gaussians, the Current World G_t, and H^P into Future Worlds G_{t+h} that move the same
-Gaussians (eq:state_decode .. eq:future_world). Rendering and losses live in splat.py / losses.py; `deploy()` drops
-the head. `load_checkpoint` and `Policy.from_checkpoint` rebuild a trained policy from a file written by train.py.
+through a bidirectional transformer (Eq. 2, eq:world_backbone). A pi0/pi0.5-style flow-matching Action Expert with its
+own, smaller weights attends to that prefix layer by layer and turns a robot-state token and noisy action tokens into a
+velocity (Eq. 3, eq:world_conditioned_action). During training only, the World Representation Head decodes H^S into a
+dense pixel-aligned field of 3D Gaussians, the Current World G_t, and H^P into Future Worlds G_{t+h} that move the same
+Gaussians (Eqs. 5-13, eq:state_decode .. eq:future_world). Rendering and losses live in splat.py / losses.py; `deploy()`
+drops the head. `load_checkpoint` and `Policy.from_checkpoint` rebuild a trained policy from a file written by train.py.
+
+Conventions: images float (B,V,3,H,W) in [0, 1], views (agentview, wrist); K (B,V,3,3) in pixels and viewmat (B,V,4,4)
+world-to-camera, OpenCV axes, as sim.py makes them; Gaussians in the world frame, metres, quaternions wxyz. This file
+imports torch only: it knows nothing of MuJoCo.
 """
 import dataclasses
 import hashlib
@@ -172,7 +176,7 @@ def at_gaussians(x, s):
 
 def unproject(depth, K, viewmat, image_size):
     """Field pixel (r, c) of view v at camera-z depth -> world point. depth (B,V,h,w) -> (B,V,h,w,3).
-    eq:depth_unprojection"""
+    Eq. 7 (eq:depth_unprojection)"""
     origin, direction = camera_rays(K, viewmat, *depth.shape[-2:], image_size)  # (B,V,1,1,3), (B,V,h,w,3)
     return origin + depth[..., None] * direction
 
@@ -230,9 +234,9 @@ class Encoded(NamedTuple):
 
 
 class Backbone(nn.Module):
-    """The "PaliGemma" prefix encoder (eq:world_backbone). Teaching scale: a small transformer trained from scratch
-    stands in for Gemma-2B, a strided conv stem (RGB plus x, y coordinate planes, CoordConv) for SigLIP; fixed 2D
-    sin-cos positions for the image tokens, learned ones for the words; no pretrained weights."""
+    """The "PaliGemma" prefix encoder (Eq. 2, eq:world_backbone). Teaching scale: a small transformer trained from
+    scratch stands in for Gemma-2B, a strided conv stem (RGB plus x, y coordinate planes, CoordConv) for SigLIP; fixed
+    2D sin-cos positions for the image tokens, learned ones for the words; no pretrained weights."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -279,11 +283,11 @@ class Backbone(nn.Module):
 
 
 class WorldTokens(nn.Module):
-    """Z^S and Z^P (eq:world_tokens). State tokens: one learned token per cell of a sqrt x sqrt grid over the agentview
-    image, plus a calibrated ray embedding: the world-frame Pluecker ray through the cell centre, through an MLP (the
-    paper says "calibrated spatial and ray embeddings"; Pluecker coordinates are this code's choice). Only the
-    agentview's rays are embedded; the head decodes the wrist's field from the same grid (WorldHead.forward).
-    Prediction tokens: one learned token per horizon slot plus a fixed sinusoidal embedding of that horizon."""
+    """Z^S and Z^P (Eq. 1, eq:world_tokens). State tokens: one learned token per cell of a sqrt x sqrt grid over the
+    agentview image, plus a calibrated ray embedding: the world-frame Pluecker ray through the cell centre, through an
+    MLP (the paper says "calibrated spatial and ray embeddings"; Pluecker coordinates are this code's choice). Only the
+    agentview's rays are embedded; the head decodes the wrist's field from the same grid (WorldHead.forward). Prediction
+    tokens: one learned token per horizon slot plus a fixed sinusoidal embedding of that horizon."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -306,8 +310,8 @@ class WorldTokens(nn.Module):
 
 
 class ActionExpert(nn.Module):
-    """pi0/pi0.5 Action Expert (eq:world_conditioned_action): a robot-state token and H_a noisy action tokens; each
-    layer's queries attend to [backbone K/V of that layer, expert K/V], so it never reads the backbone's final
+    """pi0/pi0.5 Action Expert (Eq. 3, eq:world_conditioned_action): a robot-state token and H_a noisy action tokens;
+    each layer's queries attend to [backbone K/V of that layer, expert K/V], so it never reads the backbone's final
     H^S/H^P (its last block's output and final norm serve only the head). World tokens reach it only through this
     attention: no world-to-action projector. Teaching scale: width d_expert instead of pi0's 300M-parameter Gemma."""
 
@@ -338,8 +342,8 @@ class ActionExpert(nn.Module):
 
 
 class GaussianDecoder(nn.Module):
-    """H_geo and H_app (eq:gaussian_attributes) on a feature field: one Gaussian per field pixel, centre unprojected
-    from its metric depth (eq:depth_unprojection). Returns the Gaussians flattened in (view, row, col) order."""
+    """H_geo and H_app (Eq. 6, eq:gaussian_attributes) on a feature field: one Gaussian per field pixel, centre
+    unprojected from its metric depth (Eq. 7, eq:depth_unprojection), flattened in (view, row, col) order."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -366,7 +370,7 @@ class GaussianDecoder(nn.Module):
         app_in = torch.cat([f_geo.detach(), img_feat.flatten(0, 1)], 1)  # sg[F^geo] fused with image features
         sh = self.app(app_in).unflatten(0, (B, V)).permute(0, 1, 3, 4, 2)  # (B, V, f, f, 12)
         means = unproject(depth, K, viewmat, cfg.image_size)  # (B, V, f, f, 3) one world frame for all views
-        return {"means": means.reshape(B, -1, 3),  # (B, N, 3), eq:current_world
+        return {"means": means.reshape(B, -1, 3),  # (B, N, 3), Eq. 8 (eq:current_world)
                 "quats": quats.reshape(B, -1, 4),  # (B, N, 4)
                 "scales": scales.reshape(B, -1, 3),  # (B, N, 3)
                 "opacities": torch.sigmoid(o_raw).reshape(B, -1),  # (B, N)
@@ -380,7 +384,7 @@ def per_slot(x, n):
 
 
 class WorldHead(nn.Module):
-    """World Representation Head W_psi (eq:world_head), training only: H^S -> Current World, H^P -> Future Worlds."""
+    """World Representation Head W_psi (Eq. 4, eq:world_head), training only: H^S -> G_t, H^P -> G_{t+h}."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -414,7 +418,7 @@ class WorldHead(nn.Module):
         # is told apart only by view_emb, not by a ray embedding of its own camera.
         grid = h_state.transpose(1, 2).unflatten(2, (g, g))  # (B, d, g, g), Grid(H^S)
         grid = grid[:, None] + self.view_emb[:, :, None, None]  # (B, V, d, g, g)
-        field = self.d_state(grid.flatten(0, 1)).unflatten(0, (B, V))  # (B, V, C, f, f) F^G, eq:state_decode
+        field = self.d_state(grid.flatten(0, 1)).unflatten(0, (B, V))  # (B, V, C, f, f) F^G, Eq. 5 (eq:state_decode)
         # sg[f^img]: f^img is the from-scratch stem the policy itself uses (the paper's is a pretrained encoder);
         # RGB reconstruction must not retrain the policy's only visual features
         img = self.img_proj(img_feat.detach().flatten(0, 1)).unflatten(0, (B, V))  # (B, V, C, f, f)
@@ -430,15 +434,15 @@ class WorldHead(nn.Module):
             return gaussians
         delta_mu, gate = self.h_delta(field, h_pred)
         motion = delta_mu if gate is None else gate[..., None] * delta_mu  # (B, Hn, N, 3) m * delta_mu
-        # the means move (eq:future_center), the other attributes are inherited (eq:future_world)
+        # the means move (Eq. 12, eq:future_center), the other attributes are inherited (Eq. 13, eq:future_world)
         gaussians["future"] = {"means": gaussians["means"][:, None] + motion,
                                **{k: per_slot(gaussians[k], Hn) for k in ("quats", "scales", "opacities", "sh")},
                                "delta": delta_mu, "gate": gate, "motion": motion}
         return gaussians
 
     def h_delta(self, field, h_pred):
-        """(delta_mu, m) = H_delta(F^G_i, H^P_h, e_h) (eq:future_residual): the MLP delta on [F^G_i, H^P_h + e_h],
-        its first layer split into field_proj(F^G), once for all horizons, and pred_proj(H^P + e_h). field F^G
+        """(delta_mu, m) = H_delta(F^G_i, H^P_h, e_h) (Eq. 11, eq:future_residual): the MLP delta on [F^G_i, H^P_h +
+        e_h], its first layer split into field_proj(F^G), once for all horizons, and pred_proj(H^P + e_h). field F^G
         (B, V, C, f, f), h_pred H^P (B, Hn, d) -> delta_mu (B, Hn, N, 3) metres, m (B, Hn, N) in [0, 1], None: m = 1."""
         B, C = field.shape[0], self.cfg.field_dim
         horizon = self.pred_proj(h_pred + self.horizon_emb)[:, :, None]  # (B, Hn, 1, C) from H^P_h and e_h
@@ -503,8 +507,8 @@ class Policy(nn.Module):
             getattr(self, name).copy_(x)
 
     def encode(self, obs, vl=False):
-        """The prefix (eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache. The
-        expert never reads the final states, so they are computed only for the world tokens when a head reads them
+        """The prefix (Eq. 2, eq:world_backbone): run once per observation; its per-layer K/V are the expert's cache.
+        The expert never reads the final states, so they are computed only for the world tokens when a head reads them
         (H^S, H^P; None without a head), and for every token (H^VL too) when vl."""
         ids, text_mask = (x.to(obs["rgb"].device) for x in self.tokenizer.encode(obs["instruction"]))
         tokens = self.world(obs["K"], obs["viewmat"]) if self.world is not None else None  # Z^S, Z^P (B, N_s+N_p, d)

@@ -6,9 +6,11 @@ env (reset/step) with RGB-D from two cameras, a scripted expert and the seven LI
 strength in (0, 5]; collect() runs the expert and caches demos with exact supervision (depth, valid mask, per-pixel
 body segmentation, every body's pose), from which losses.scene_flow computes the exact 3D flow.
 
-Conventions (../shared/DESIGN.md): metres, seconds, radians; control at 10 Hz; cameras in the OpenCV convention
+Conventions (README.md, "Conventions"): metres, seconds, radians; control at 10 Hz; cameras in the OpenCV convention
 (x right, y down, z forward), K in pixels with pixel centres at (j+0.5, i+0.5), viewmat world-to-camera; depth is
-camera-frame z in metres and a pixel with no surface is invalid; quaternions wxyz.
+camera-frame z in metres and a pixel with no surface is invalid; quaternions wxyz; views ordered VIEWS, images uint8
+(V,H,W,3). Episode seeds: demos 0+ (fine-tuning) and 500,000+ (the base's), test 1,000,000+, validation 2,000,000+.
+This file knows nothing of the model or the losses (numpy, mujoco and cv2 only).
 """
 import os
 import sys

@@ -1092,9 +1092,10 @@ def test_shapes_every_variant(variant):
         gate = torch.ones(B, Hn, N)
     else:
         assert gate.shape == (B, Hn, N) and bool((gate > 0).all() and (gate < 1).all()) and gate.std() > 0
-    assert torch.allclose(fut["means"], w["means"][:, None] + gate[..., None] * fut["delta"])  # eq:future_center
+    # Eq. 12 (eq:future_center)
+    assert torch.allclose(fut["means"], w["means"][:, None] + gate[..., None] * fut["delta"])
     assert not torch.allclose(fut["means"][:, 0], w["means"])
-    for k in ("quats", "scales", "opacities", "sh"):  # eq:future_world: inherited
+    for k in ("quats", "scales", "opacities", "sh"):  # Eq. 13 (eq:future_world): inherited
         assert torch.equal(fut[k], w[k][:, None].expand_as(fut[k]))
 
 
@@ -1508,7 +1509,7 @@ def test_current_loss_renders_each_view_of_the_shared_world():
 
 
 def test_depth_map_term_supervises_every_views_decoded_depth():
-    """bar D_t (eq:gaussian_attributes) is compared with the depth at each Gaussian's pixel, for every view,
+    """bar D_t (Eq. 6, eq:gaussian_attributes) is compared with the depth at each Gaussian's pixel, for every view,
     rendered or not: L1 in metres over the valid cells only, by hand."""
     gaussians, targets = fake_gaussians(R=1, V=1)
     gaussians["depth"].requires_grad_(True)
@@ -1563,9 +1564,9 @@ def test_gaussian_scale_is_the_footprint_of_its_depth_gradient_included():
 
 
 def test_total_loss_weights_every_term_of_the_joint_objective():
-    """eq:joint_objective: L = L_act + lambda_cur L_cur + lambda_fut L_fut; L_cur (eq:current_objective) has RGB,
-    depth, alpha and the scale regulariser, L_fut (eq:future_objective) RGB, depth, flow and static consistency,
-    no alpha; each weight multiplies its own term."""
+    """Eq. 16 (eq:joint_objective): L = L_act + lambda_cur L_cur + lambda_fut L_fut; L_cur (Eq. 10) has RGB, depth,
+    alpha and the scale regulariser, L_fut (Eq. 15) RGB, depth, flow and static consistency, no alpha; each weight
+    multiplies its own term."""
     gaussians, targets = fake_gaussians()
     out = {"v": torch.zeros(1, 8, 4), "u": torch.ones(1, 8, 4), "gaussians": gaussians}
     w = losses.LossWeights(cur=0.5, fut=2.0, rgb=1.5, depth=0.7, alpha=0.3, reg=0.2, flow=4.0, stat=3.0)

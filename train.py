@@ -14,8 +14,9 @@ subsampled), checkpoints atomically to runs/<variant>/ckpt.pt (--resume continue
 run is refused unless --overwrite, preflight), then evaluates the deployed policy briefly and writes the
 decoded-world figure (evaluate.after_training).
 
-Every field of TrainConfig, model.ModelConfig and losses.LossWeights (as --lambda-<term>) is a flag (--help); the
-README lists the commands (--tiny, --bench, --resume, --make-base, torchrun).
+Every field of TrainConfig, model.ModelConfig and losses.LossWeights (as --lambda-<term>) is a flag (--help). Also:
+--tiny (the whole pipeline in seconds), --bench (ms per step of every variant), --resume (bit-exact at the same thread
+count), --make-base (stage 1), and `torchrun --nproc_per_node=2 train.py --out runs/ddp` (DistributedDataParallel).
 """
 import argparse
 import hashlib
@@ -279,7 +280,7 @@ class Demos:
         return {k: x.flatten(0, 1) for k, x in out.items()}            # (M*Vr, ...)
 
     def world_targets(self, idx, rng, cfg, future):
-        """Current targets for idx, and future targets for cfg.render_horizons random slots (eq:future_render),
+        """Current targets for idx, and future targets for cfg.render_horizons random slots (Eq. 14, eq:future_render),
         both seen from the same cfg.render_views random views; the current targets also hold every view's depth
         at each Gaussian's pixel (for bar D_t)."""
         A, s = self.arrays, self.arrays["rgb"].shape[2] // self.field
