@@ -394,8 +394,7 @@ def attention_shares(policy, conditions=(("standard", 1), ("camera", 1.5)), epis
 
 
 def chunk_latency(policies, obs, repeats=30):
-    """Median seconds for one action chunk (prefix once + num_steps expert steps), batch 1, warm, for each policy;
-    the policies take turns, so that load from other processes hits them alike."""
+    """Median seconds for one action chunk (prefix, then its flow steps), batch 1, warm, each policy in turn."""
     device = next(policies[0].parameters()).device
     batch = obs_to_batch([obs], device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)  # a CUDA call returns before it ends
@@ -409,6 +408,16 @@ def chunk_latency(policies, obs, repeats=30):
             if i >= 3:
                 t.append(time.perf_counter() - t0)
     return [float(np.median(t)) for t in times]
+
+
+def matmul_rate(n=1024, repeats=10):
+    """FLOP/s of an n x n by n x n float32 matmul on this machine now, median of `repeats`: the step's yardstick."""
+    a, b, times = torch.randn(n, n), torch.randn(n, n), []
+    for _ in range(repeats + 2):                                         # 2 warm-up products
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2 * n ** 3 / np.median(times[2:])
 
 
 def prefix_groups(cfg, words):

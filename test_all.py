@@ -1760,7 +1760,7 @@ def test_bench_trains_with_the_model_flags_and_loss_weights_given(tiny_run, monk
         (policy.cfg.variant, policy.cfg.field_dim, policy.cfg.d_model, weights.flow, rasterize)))
     train.bench(cfg, w, model_fields, ["pi05", "full"], steps=1)
     d, tiled, dense = train.TINY["d_model"], splat.rasterize, splat.rasterize_dense
-    assert seen == [("pi05", 32, d, 0.0, tiled), ("full", 32, d, 0.0, tiled), ("full", 32, d, 0.0, dense)] * 3
+    assert seen == [("pi05", 32, d, 0.0, tiled), ("full", 32, d, 0.0, tiled), ("full", 32, d, 0.0, dense)] * 4
 
 
 @pytest.mark.parametrize("argv, message", [

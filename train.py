@@ -14,9 +14,8 @@ subsampled), checkpoints atomically to runs/<variant>/ckpt.pt (--resume continue
 run is refused unless --overwrite, preflight), then evaluates the deployed policy briefly and writes the
 decoded-world figure (evaluate.after_training).
 
-Every field of TrainConfig, model.ModelConfig and losses.LossWeights (as --lambda-<term>) is a flag (--help). Also:
---tiny (the whole pipeline in seconds), --bench (ms per step of every variant), --resume (bit-exact at the same thread
-count), --make-base (stage 1), and `torchrun --nproc_per_node=2 train.py --out runs/ddp` (DistributedDataParallel).
+Every field of TrainConfig, model.ModelConfig and losses.LossWeights (as --lambda-<term>) is a flag; --help also
+lists --tiny, --bench, --resume and --make-base, and `torchrun --nproc_per_node=2 train.py` runs DDP.
 """
 import argparse
 import hashlib
@@ -34,6 +33,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
 
 import evaluate
 import losses
@@ -134,9 +134,8 @@ def train_step(policy, opt, demos, cfg, weights, rng, device, shard=None, batch_
 
 
 def clip_gradients(policy, max_norm):
-    """Clip the policy's and the training-only head's gradient norms each on its own. One global norm would let
-    the head's motion terms (lambda 10, large while the head is fresh) scale down the policy's step; the head's
-    gradient into the backbone counts with the policy."""
+    """Clip the policy's and the training-only head's gradient norms each on its own: one global norm would let the
+    fresh head's motion terms (lambda 10) shrink the policy's step. Its gradient into the backbone is the policy's."""
     head = {id(p) for p in policy.head.parameters()} if policy.head is not None else set()
     for group in ([p for p in policy.parameters() if id(p) not in head],
                   [p for p in policy.parameters() if id(p) in head]):
@@ -169,7 +168,7 @@ def train(cfg, weights, model_fields=None, resume=False, base=None):
         policy.set_normalization(*demos.stats())
     policy.to(device).train()                                            # before the optimiser holds its state
     ema = model.Policy(mcfg)
-    opt = torch.optim.AdamW(param_groups(policy, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    opt = torch.optim.AdamW(param_groups(policy, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
     streams, step = rng_streams(cfg, rank), 0
     if prior is not None:
         streams, step = restore(prior, policy, opt, cfg, rank, n_ranks, device, streams), prior["step"]
@@ -252,9 +251,8 @@ class Demos:
                 for v in (x.mean(0), np.maximum(x.std(0), 1e-3))]
 
     def policy_batch(self, idx, rng, augment, plain=0):
-        """Policy inputs for steps idx, with openpi's augmentation when `augment` (augment_images; the first
-        `plain` samples keep their geometry). The world objective's targets (world_targets) stay the
-        un-augmented frames: the head decodes the world, not the augmentation."""
+        """Policy inputs for steps idx, with openpi's augmentation when `augment` (augment_images; the first `plain`
+        keep their geometry). world_targets stay un-augmented: the head decodes the world, not the augmentation."""
         A = self.arrays
         steps = np.minimum(idx[:, None] + np.arange(self.chunk), self.last[idx][:, None])  # past the end: the
         rgb = torch.from_numpy(A["rgb"][idx]).permute(0, 1, 4, 2, 3).float() / 255  # resting frame's hold
@@ -280,9 +278,8 @@ class Demos:
         return {k: x.flatten(0, 1) for k, x in out.items()}            # (M*Vr, ...)
 
     def world_targets(self, idx, rng, cfg, future):
-        """Current targets for idx, and future targets for cfg.render_horizons random slots (Eq. 14, eq:future_render),
-        both seen from the same cfg.render_views random views; the current targets also hold every view's depth
-        at each Gaussian's pixel (for bar D_t)."""
+        """Current targets for idx, future ones for cfg.render_horizons random slots (Eq. 14, eq:future_render), seen
+        from the same cfg.render_views random views; and every view's depth at each Gaussian's pixel (for bar D_t)."""
         A, s = self.arrays, self.arrays["rgb"].shape[2] // self.field
         views = np.sort(rng.choice(A["rgb"].shape[1], cfg.render_views, replace=False))
         targets = {"cur": self.images(idx, views, cfg.render_size)}
@@ -380,9 +377,8 @@ def resumed_config(prior, cfg, ckpt_path):
 
 
 def restore(prior, policy, opt, cfg, rank, n_ranks, device, streams):
-    """Load a checkpoint's weights and optimiser state; returns the random streams to continue with. One process
-    replays its saved streams, so the run goes on as if unbroken; under DDP only rank 0's were saved, so each rank
-    starts fresh ones (not a replay of step 0's batches)."""
+    """Load a checkpoint's weights and optimiser state; returns the random streams to go on with: one process replays
+    its saved streams (as if unbroken); under DDP only rank 0's were saved, so each rank starts fresh ones."""
     policy.load_state_dict(prior["model"])
     opt.load_state_dict(prior["optimizer"])
     if n_ranks > 1:
@@ -428,8 +424,7 @@ def silent(*args, **kwargs):
 
 
 def collect_demos(cfg, rank=0, n_ranks=1, episodes=None):
-    """The run's demo files, collected if missing (rank 0 first: one writer for the cache). The cache has one
-    folder per camera setting and task set, so runs that differ in them never share demos."""
+    """The run's demo files, collected if missing (rank 0 first), a cache folder per camera setting and task set."""
     out_dir = cfg.data_dir or ("data/demos" + ("" if cfg.camera_jitter else "_fixed")
                                + ("" if cfg.tasks == 1 else f"_{cfg.tasks}tasks"))
     if rank > 0:
@@ -561,21 +556,25 @@ def run_label(cfg, mcfg, weights):
 
 
 def bench(cfg, weights, model_fields, variants, steps=20):
-    """Parameters and median training-step time of each variant (a fresh policy, model_fields changed) at the same
-    batch size on up to 40 cached demos, interleaved in one run (the machine may be shared: compare the ratios)."""
+    """Parameters, FLOPs and median step time of each variant (a fresh policy, model_fields changed) on up to 40 demos,
+    interleaved in one run (the machine may be shared: compare ratios), and the share of the step the FLOPs would
+    take at this machine's matmul rate, measured in the same run: the rest is what the arithmetic does not explain."""
     files = collect_demos(cfg, episodes=min(cfg.episodes, 40))
     vocab = model.Tokenizer.build([str(np.load(f)["instruction"]) for f in files])
-    runs = {}
-    for v in variants:
-        policy = model.Policy(model.ModelConfig(**{**model_fields, "variant": v, "vocab": vocab}))
-        runs[v] = (policy, torch.optim.AdamW(policy.parameters(), lr=cfg.lr, fused=True))
-    demos = Demos(files, policy.cfg.chunk, policy.cfg.horizons, policy.cfg.field_size)
+    runs = {v: model.Policy(model.ModelConfig(**{**model_fields, "variant": v, "vocab": vocab})) for v in variants}
+    runs = {v: (policy, torch.optim.AdamW(policy.parameters(), lr=cfg.lr)) for v, policy in runs.items()}
+    mcfg = runs[variants[0]][0].cfg
+    demos = Demos(files, mcfg.chunk, mcfg.horizons, mcfg.field_size)
     for policy, _ in runs.values():
         policy.set_normalization(*demos.stats())
     rows = {v: (v, splat.rasterize) for v in variants}                   # label: (variant, rasterizer it trains with)
     if "full" in variants:                                               # what the tiled rasterizer buys
         rows["full, dense rasterizer"] = ("full", splat.rasterize_dense)
-    rng, times = np.random.default_rng(0), {label: [] for label in rows}
+    rng, times, flops, rate = np.random.default_rng(0), {label: [] for label in rows}, {}, evaluate.matmul_rate()
+    for label, (v, rasterize) in rows.items():                           # a first step of each, counting FLOPs
+        with FlopCounterMode(display=False) as counter:
+            train_step(*runs[v], demos, cfg, weights, rng, torch.device("cpu"), rasterize=rasterize)
+        flops[label] = counter.get_total_flops()
     for i in range(steps + 2):                                           # 2 warm-up rounds
         for label, (v, rasterize) in rows.items():
             t0 = time.perf_counter()
@@ -583,11 +582,13 @@ def bench(cfg, weights, model_fields, variants, steps=20):
             if i >= 2:
                 times[label].append(time.perf_counter() - t0)
     base = np.median(times[variants[0]])
-    print(f"| variant | parameters (M) | ms / training step (batch {cfg.batch_size}, median of {steps}) "
-          f"| ratio to {variants[0]} |\n|---|---|---|---|")
+    print(f"A {torch.get_num_threads()}-thread 1024^3 float32 matmul here: {rate / 1e9:.0f} GFLOP/s\n\n"
+          f"| variant | parameters (M) | GFLOP / step | ms / training step (batch {cfg.batch_size}, median of {steps}) "
+          f"| share of the matmul rate | ratio to {variants[0]} |\n|---|---|---|---|---|---|")
     for label, (v, _) in rows.items():
-        print(f"| {label} | {runs[v][0].param_counts()['total'] / 1e6:.3f} | {np.median(times[label]) * 1e3:.0f} "
-              f"| {np.median(times[label]) / base:.2f} |")
+        t = np.median(times[label])
+        print(f"| {label} | {runs[v][0].param_counts()['total'] / 1e6:.3f} | {flops[label] / 1e9:.2f} | {t * 1e3:.0f} "
+              f"| {flops[label] / rate / t:.2f} | {t / base:.2f} |")
 
 
 TINY = {"from_scratch": True, "episodes": 2, "steps": 4, "batch_size": 4, "warmup": 1, "render_batch": 2,
@@ -615,9 +616,8 @@ def parse_args(argv=None):
             if f.name in skip:
                 continue
             kind = type(f.default)                                      # every field has a default
-            kw = {"nargs": "+", "type": type(f.default[0])} if kind is tuple else {"type": kind}
-            if kind is bool:
-                kw = {"action": argparse.BooleanOptionalAction}
+            kw = {"action": argparse.BooleanOptionalAction} if kind is bool else \
+                {"nargs": "+", "type": type(f.default[0])} if kind is tuple else {"type": kind}
             group.add_argument("--" + (prefix + f.name).replace("_", "-"), dest=prefix + f.name,
                                default=argparse.SUPPRESS, help=helps.get(f.name, "").replace("%", "%%"), **kw)
     p.add_argument("--make-base", action="store_true", help="stage 1: train the base with the preset " + ", ".join(
