@@ -320,8 +320,8 @@ def _mean(sums, key):
 def feature_change(policy, shifts=("camera", "light", "background"), episodes=20, seed=VAL_SEED, tasks=1):
     """How far a shift moves the policy, on the first frame of the same validation seeds (same layout and state),
     levels 1-5 in turn: |f(shifted) - f(standard)| / |f(standard)| of the stem's and the backbone's outputs (image
-    and word tokens), and how far (cm) the first action chunk's gripper path moves (its actions' xyz, clipped as
-    sim.step clips them, summed; same flow noise), which camera, light and background should leave where it is.
+    and word tokens: not for the language shift), and how far (cm) the first action chunk's gripper path moves (its
+    actions' xyz, clipped as sim.step clips them, summed; same flow noise), which these shifts should leave alone.
     Returns {shift: {measure: value}}, and under "flow noise" the path's change under a second noise draw alone."""
     env, policy = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval()
     device = next(policy.parameters()).device
@@ -361,7 +361,7 @@ def attention_shares(policy, conditions=(("standard", 1), ("camera", 1.5)), epis
     """What the expert reads: per layer, the share of its action tokens' attention mass on the prefix's image, word,
     World State (Z^S) and World Prediction (Z^P) tokens and on its own suffix (state and action tokens), averaged
     over heads, action tokens, the flow steps of one chunk and the first frames of `episodes` validation seeds, per
-    (shift, strength), recomputed from each layer's queries and keys with model.attention, as the expert forms them."""
+    (shift, strength), recomputed from each layer's queries and keys as scaled_dot_product_attention forms them."""
     env, policy, cfg = sim.PickPlaceEnv(image_size=policy.cfg.image_size, tasks=tasks), policy.eval(), policy.cfg
     device = next(policy.parameters()).device
     rows = []
@@ -383,9 +383,9 @@ def attention_shares(policy, conditions=(("standard", 1), ("camera", 1.5)), epis
         for j, out in enumerate(qkv):                                    # flow step j // n_layers, layer j % n_layers
             q, k, _ = out.unflatten(-1, (3, cfg.n_heads, -1)).permute(2, 0, 3, 1, 4)  # each (B, h, 1 + H_a, hd)
             keys = torch.cat([prefix.kv[j % cfg.n_layers][0], k], 2)       # (B, h, Lp + 1 + H_a, hd)
-            keep = torch.cat([prefix.mask, torch.ones(episodes, k.shape[2], dtype=torch.bool, device=device)], 1)
-            weights = model.attention(q, keys, keep)                     # (B, h, 1 + H_a, Lp + 1 + H_a)
-            mass[j % cfg.n_layers] += weights[:, :, 1:].mean((0, 1, 2)).cpu()  # the action tokens' queries
+            mask = torch.cat([prefix.mask, torch.ones(episodes, k.shape[2], dtype=torch.bool, device=device)], 1)
+            logits = (q @ keys.transpose(-1, -2) / math.sqrt(q.shape[-1])).masked_fill(~mask[:, None, None], -math.inf)
+            mass[j % cfg.n_layers] += logits.softmax(-1)[:, :, 1:].mean((0, 1, 2)).cpu()  # the action tokens' queries
         mass /= len(qkv) // cfg.n_layers
         for layer in range(cfg.n_layers):
             rows.append({"condition": f"{shift}" + (f" {strength:g}" if shift != "standard" else ""), "layer": layer,
@@ -397,7 +397,7 @@ def chunk_latency(policies, obs, repeats=30):
     """Median seconds for one action chunk (prefix, then its flow steps), batch 1, warm, each policy in turn."""
     device = next(policies[0].parameters()).device
     batch = obs_to_batch([obs], device)
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)  # a CUDA call returns before it ends
+    sync = torch.cuda.synchronize if device.type == "cuda" else torch.cpu.synchronize  # CUDA returns before the end
     times = [[] for _ in policies]
     for i in range(3 + repeats):                                         # 3 warm-up rounds
         for p, t in zip(policies, times):
@@ -411,7 +411,7 @@ def chunk_latency(policies, obs, repeats=30):
 
 
 def matmul_rate(n=1024, repeats=10):
-    """FLOP/s of an n x n by n x n float32 matmul on this machine now, median of `repeats`: the step's yardstick."""
+    """FLOP/s of an n x n by n x n float32 matmul here now, median of `repeats`: train.bench's yardstick."""
     a, b, times = torch.randn(n, n), torch.randn(n, n), []
     for _ in range(repeats + 2):                                         # 2 warm-up products
         t0 = time.perf_counter()

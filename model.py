@@ -6,8 +6,8 @@ through a bidirectional transformer (Eq. 2, eq:world_backbone). A pi0/pi0.5-styl
 own, smaller weights attends to that prefix layer by layer and turns a robot-state token and noisy action tokens into a
 velocity (Eq. 3, eq:world_conditioned_action). During training only, the World Representation Head decodes H^S into a
 dense pixel-aligned field of 3D Gaussians, the Current World G_t, and H^P into Future Worlds G_{t+h} that move the same
-Gaussians (Eqs. 5-13, eq:state_decode .. eq:future_world). Rendering and losses live in splat.py / losses.py; `deploy()`
-drops the head. `load_checkpoint` and `Policy.from_checkpoint` rebuild a trained policy from a file written by train.py.
+Gaussians (Eqs. 4-8 and 11-13). Rendering and losses live in splat.py / losses.py; `deploy()` drops the head.
+`load_checkpoint` and `Policy.from_checkpoint` rebuild a trained policy from a file written by train.py.
 
 Conventions: images float (B,V,3,H,W) in [0, 1], views (agentview, wrist); K (B,V,3,3) in pixels and viewmat (B,V,4,4)
 world-to-camera, OpenCV axes, as sim.py makes them; Gaussians in the world frame, metres, quaternions wxyz. This file
@@ -48,8 +48,8 @@ class ModelConfig:
     stem_channels: int = 32         # channels of the conv stem
     stem_layers: int = 4            # stride-2 3x3 convs in the stem: image_size / 2**stem_layers tokens per side
     vocab: tuple = (PAD, UNK)       # word vocabulary (Tokenizer.build), index 0 pad, 1 unk
-    max_text_len: int = 16          # language tokens (longer instructions are truncated)
-    n_state_tokens: int = 16        # N_s World State Tokens, a perfect square; with N_p 20 of the 68 prefix tokens
+    max_text_len: int = 16          # most word tokens (longer instructions truncated); a batch pads to its longest
+    n_state_tokens: int = 16        # N_s World State Tokens, a perfect square; with N_p 20 of 60 tokens (8 words)
     n_pred_tokens: int = 4          # N_p World Prediction Tokens, one per horizon slot
     horizons: tuple = (2, 4, 6, 8)  # prediction horizons in control steps, len == n_pred_tokens
     field_size: int = 16            # Gaussians per view side, pixel-aligned with the image
@@ -181,13 +181,6 @@ def unproject(depth, K, viewmat, image_size):
     return origin + depth[..., None] * direction
 
 
-def attention(q, k, mask):
-    """Softmax attention weights (B, h, Lq, Lk) of queries q (B, h, Lq, hd) on keys k (B, h, Lk, hd); mask (B, Lk),
-    True = attend. Written out rather than F.scaled_dot_product_attention: as fast on a CPU at these sizes."""
-    logits = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])
-    return logits.masked_fill(~mask[:, None, None, :], -math.inf).softmax(-1)
-
-
 class Block(nn.Module):
     """Pre-norm transformer layer. The backbone's has plain RMSNorm; the expert's (adaptive) has adaRMSNorm on the
     flow time (pi0.5: scale, shift and a residual gate) and also attends to the backbone's keys and values of the
@@ -218,7 +211,7 @@ class Block(nn.Module):
             q, x = q[:, :, first:], x[:, first:]
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)  # (B, h, Lp + L, hd)
-        a = attention(q, k, mask) @ v  # (B, h, L, hd)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (B, h, L', hd)
         x = x + g1 * self.proj(a.transpose(1, 2).flatten(2))
         x = x + g2 * self.mlp(self.norm2(x) * (1 + s2) + b2)
         return x, kv
@@ -312,8 +305,8 @@ class WorldTokens(nn.Module):
 class ActionExpert(nn.Module):
     """pi0/pi0.5 Action Expert (Eq. 3, eq:world_conditioned_action): a robot-state token and H_a noisy action tokens;
     each layer's queries attend to [backbone K/V of that layer, expert K/V], so it never reads the backbone's final
-    H^S/H^P (its last block's output and final norm serve only the head). World tokens reach it only through this
-    attention: no world-to-action projector. Teaching scale: width d_expert instead of pi0's 300M-parameter Gemma."""
+    H^S/H^P (the backbone's last block output and final norm serve the head and the probes). World tokens reach it
+    only through this attention: no world-to-action projector. Teaching scale: width d_expert, not pi0's 300M Gemma."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -455,8 +448,8 @@ class Prefix(NamedTuple):
     kv: list  # per layer (k, v), each (B, h, Lp, hd)
     mask: torch.Tensor  # (B, Lp) key padding mask, True = attend
     h_vl: torch.Tensor  # (B, L_img + L_text, d) H^VL, None unless encode(vl=True)
-    h_s: torch.Tensor  # (B, N_s, d) H^S, None for pi05
-    h_p: torch.Tensor  # (B, N_p, d) H^P, None for pi05
+    h_s: torch.Tensor  # (B, N_s, d) H^S, None unless a head reads it (or encode(vl=True))
+    h_p: torch.Tensor  # (B, N_p, d) H^P, likewise
     img_feat: torch.Tensor  # (B, V, c, f, f) stem features, f^img
     state: torch.Tensor  # (B, S) normalised robot state
     readout: torch.Tensor  # (B, 2, 3) the read-out object and plate positions, metres; None without target_readout

@@ -1873,19 +1873,19 @@ def test_feature_change_is_zero_without_a_shift_and_positive_with_one(tiny_run):
 
 
 def test_attention_shares_are_the_weights_the_expert_attends_with(monkeypatch):
-    """attention_shares recomputes each layer's weights from its queries and keys; against the weights that
-    model.attention returns inside the expert's layers."""
+    """attention_shares recomputes each layer's weights from its queries and keys; against the weights formed from
+    the very q, k and mask that scaled_dot_product_attention receives in the expert's layers."""
     cfg = model.ModelConfig(vocab=VOCAB, n_layers=2)
-    policy, seen, attention = model.Policy(cfg).eval(), [], model.attention
+    policy, seen, sdpa = model.Policy(cfg).eval(), [], model.F.scaled_dot_product_attention
     for p in policy.parameters():                                        # non-uniform attention
         p.data += 0.3 * torch.randn_like(p)
 
-    def recording(q, k, mask):
-        w = attention(q, k, mask)
-        if q.shape[2] == 1 + cfg.chunk and len(seen) < cfg.flow_steps * cfg.n_layers:  # the expert's queries in
-            seen.append(w[:, :, 1:].mean((0, 1, 2)))  # its layers, not attention_shares' own calls after them
-        return w
-    monkeypatch.setattr(model, "attention", recording)
+    def recording(q, k, v, attn_mask=None):
+        if q.shape[2] == 1 + cfg.chunk:                                  # the expert's suffix queries
+            w = (q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])).masked_fill(~attn_mask, -math.inf).softmax(-1)
+            seen.append(w[:, :, 1:].mean((0, 1, 2)))
+        return sdpa(q, k, v, attn_mask=attn_mask)
+    monkeypatch.setattr(model.F, "scaled_dot_product_attention", recording)
     rows = evaluate.attention_shares(policy, conditions=(("standard", 1),), episodes=2)
     mass = torch.stack(seen).unflatten(0, (-1, cfg.n_layers)).mean(0)    # (layers, keys): mean over flow steps
     words = mass.shape[1] - sum(evaluate.prefix_groups(cfg, 0).values()) - (1 + cfg.chunk)  # the padded words
