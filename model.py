@@ -508,11 +508,10 @@ class Policy(nn.Module):
         n_tokens = 0 if tokens is None else tokens.shape[1]
         keep = None if vl else n_tokens if self.head is not None else 0  # the final states anyone reads
         enc = self.backbone(obs["rgb"], ids, text_mask, tokens, read_words=self.target_head is not None, keep=keep)
-        h = enc.hidden
-        n_vl = h.shape[1] - n_tokens
+        h, n_vl = enc.hidden, enc.mask.shape[1] - n_tokens  # h (B, keep or Lp, d); H^VL is the prefix's first n_vl
         h_s = h_p = None
-        if tokens is not None and keep != 0:
-            h_s, h_p = h[:, n_vl:].split([self.cfg.n_state_tokens, self.cfg.n_pred_tokens], 1)  # H^S, H^P
+        if n_tokens and keep != 0:
+            h_s, h_p = h[:, -n_tokens:].split([self.cfg.n_state_tokens, self.cfg.n_pred_tokens], 1)  # H^S, H^P
         state = (obs["state"] - self.state_mean) / self.state_std  # (B, S)
         readout = None
         if self.target_head is not None:  # (B, 2, 3) metres; the layer outputs decimetres, unit-scale targets
